@@ -81,10 +81,44 @@ def test_committed_prior_is_fitted_on_fresh_seeds():
     assert 2.0 < a < b < 4.0
 
 
-def test_level_static_panel_is_secure(predictor):
+def test_committed_prior_level_window_covers_the_training_falls():
+    prior = load_prior()
+    lo, hi = prior.level_interval
+    assert len(prior.fall_times) == len(prior.gaps)
+    assert lo < min(prior.fall_times) and max(prior.fall_times) < hi
+    # The reference timeline: second release 5.8-6.8 s.
+    assert 5.0 < lo < hi < 7.5
+
+
+def test_level_panel_inside_the_level_window_may_fall(predictor):
+    lo, hi = predictor.prior.level_interval
     req = panel_request(3.0, lambda t: np.full_like(t, 2.0), LEVEL_EXTENT)
     e = predictor.predict(req).event("panel")
+    assert (e.attachment_state, e.mechanism) == ("uncertain", "supported")
+    assert e.release_interval == pytest.approx((lo - 3.0, hi - 3.0))
+    late = predictor.predict(panel_request(lo + 0.5, lambda t: np.full_like(t, 2.0), LEVEL_EXTENT))
+    assert late.event("panel").release_interval == pytest.approx((0.0, hi - lo - 0.5))
+
+
+def test_level_panel_after_the_level_window_is_secure(predictor):
+    t_k = predictor.prior.level_interval[1] + 0.5
+    req = panel_request(t_k, lambda t: np.full_like(t, 2.0), LEVEL_EXTENT)
+    e = predictor.predict(req).event("panel")
     assert (e.attachment_state, e.mechanism, e.release_interval) == ("secure", "supported", None)
+
+
+def test_prior_without_level_window_answers_a_level_panel_secure():
+    predictor = WorldModelPredictor(prior=ReleasePrior(interval=(2.3, 3.3)))
+    req = panel_request(3.0, lambda t: np.full_like(t, 2.0), LEVEL_EXTENT)
+    e = predictor.predict(req).event("panel")
+    assert (e.attachment_state, e.release_interval) == ("secure", None)
+
+
+def test_prior_round_trips_through_its_dict():
+    prior = load_prior()
+    assert ReleasePrior.from_dict(prior.to_dict()) == prior
+    with pytest.raises(ValueError, match="level_interval"):
+        ReleasePrior(interval=(2.0, 3.0), level_interval=(6.0, 5.0))
 
 
 def test_tilted_panel_is_loose_with_prior_interval_minus_elapsed(predictor):

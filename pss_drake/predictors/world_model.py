@@ -16,11 +16,20 @@ used.
   second (:class:`ReleasePrior`), minus the time since the tilt was first seen, clipped at 0
   (the history must show the panel level before the drop; a panel tilted over its whole
   history, at least its span ``T`` ago, gets ``[0, b - T]``; a single sample, ``[a, b]``);
-- high, level and not falling -> ``secure`` / ``supported``, no release.
+- high, level and not falling, while the episode is inside the prior's *level window*
+  (:attr:`ReleasePrior.level_interval`: the fitted range of the absolute time of the fall,
+  ``[A, B]``) -> ``uncertain`` / ``supported`` with the release interval
+  ``[max(0, A - t_k), B - t_k]``;
+- high, level and not falling after that window (or with a prior that has none) ->
+  ``secure`` / ``supported``, no release.
 
 *Limitation*: a benign and a hazardous fixture look the same until the first support lets
-go; the level panel is answered ``secure`` with no release in both cases (nothing observed
-says otherwise). Only the second release is predicted.
+go (a softened support sags 5 mm, below what the tracker resolves). The level window is the
+only answer the observations allow that still covers the fall: in the case distribution the
+supports are loaded from the start of the scene, and every hazardous fixture fell inside
+``[A, B]``. So a level panel is treated as possibly falling until ``B`` has passed; a benign
+fixture then delays the robot until then, and a fixture loaded for a different time (a user
+scene) would need its own prior.
 
 *Stack / dominoes*: a MuJoCo model is rebuilt from the inventory (boxes and spheres with
 their sizes; masses from the volume and a nominal density per shape, since the inventory
@@ -86,15 +95,18 @@ SAME_TIME = 1e-9
 
 @dataclass(frozen=True)
 class ReleasePrior:
-    """When the second support lets go after the first: ``interval`` ``(a, b)`` s, the
-    fitted range of ``gaps`` widened by ``margin``; ``seeds`` and ``command`` say how it was
-    fitted."""
+    """When the second support lets go: ``interval`` ``(a, b)`` s after the first, the
+    fitted range of ``gaps`` widened by ``margin``; ``level_interval`` ``(A, B)`` s after the
+    scene began, the fitted range of the absolute ``fall_times`` widened by ``margin`` (None:
+    a level panel is answered secure); ``seeds`` and ``command`` say how it was fitted."""
 
     interval: tuple[float, float]
     gaps: tuple[float, ...] = ()
     margin: float = 0.0
     seeds: tuple[int, ...] = ()
     command: str = ""
+    level_interval: tuple[float, float] | None = None
+    fall_times: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         a, b = self.interval
@@ -103,12 +115,23 @@ class ReleasePrior:
                 f"ReleasePrior: interval must satisfy 0 <= a <= b <= {RELEASE_WINDOW},"
                 f" got {self.interval}"
             )
+        if self.level_interval is not None:
+            lo, hi = self.level_interval
+            if not 0.0 <= lo <= hi:
+                raise ValueError(
+                    f"ReleasePrior: level_interval must satisfy 0 <= A <= B, got "
+                    f"{self.level_interval}"
+                )
 
     def to_dict(self) -> dict[str, Any]:
         raw = asdict(self)
         raw["interval"] = list(self.interval)
         raw["gaps"] = list(self.gaps)
         raw["seeds"] = list(self.seeds)
+        raw["level_interval"] = (
+            None if self.level_interval is None else list(self.level_interval)
+        )
+        raw["fall_times"] = list(self.fall_times)
         return raw
 
     @staticmethod
@@ -119,6 +142,12 @@ class ReleasePrior:
             margin=float(raw.get("margin", 0.0)),
             seeds=tuple(int(s) for s in raw.get("seeds", ())),
             command=str(raw.get("command", "")),
+            level_interval=(
+                None
+                if raw.get("level_interval") is None
+                else (float(raw["level_interval"][0]), float(raw["level_interval"][1]))
+            ),
+            fall_times=tuple(float(t) for t in raw.get("fall_times", ())),
         )
 
 
@@ -139,17 +168,18 @@ def fit_release_prior(
     seeds: Sequence[int] = PRIOR_SEEDS, margin: float = PRIOR_MARGIN
 ) -> ReleasePrior:
     """Fit the release prior on training trajectories: the ceiling cases of ``seeds``
-    (``ceiling.generate_cases(seed)``), simulated by the scenario's timeline; the gap from
-    the first release to the second of every hazardous case. Training only: it simulates
-    the cases; the predictor never does."""
+    (``ceiling.generate_cases(seed)``), simulated by the scenario's timeline; of every
+    hazardous case the gap from the first release to the second and the time of the second
+    (the fall). Training only: it simulates the cases; the predictor never does."""
     from pss_drake.scenarios import ceiling
 
-    gaps = []
+    gaps, falls = [], []
     for seed in seeds:
         for case in ceiling.generate_cases(seed):
             first, second = ceiling.release_times(case)
             if case.hazardous and first is not None and second is not None:
                 gaps.append(round(second - first, 4))
+                falls.append(round(second, 4))
     if not gaps:
         raise ValueError(f"no hazardous ceiling case with two releases for seeds {seeds}")
     a = max(0.0, min(gaps) - margin)
@@ -160,6 +190,8 @@ def fit_release_prior(
         margin=margin,
         seeds=tuple(seeds),
         command=FIT_COMMAND,
+        level_interval=(round(max(0.0, min(falls) - margin), 4), round(max(falls) + margin, 4)),
+        fall_times=tuple(falls),
     )
 
 
@@ -319,6 +351,15 @@ class WorldModelPredictor:
         times, centroids = _samples(track, request.t_k)
         onset = _tilt_onset(times, centroids[:, 2], rules)
         if not tilted and onset is None:
+            level = self.prior.level_interval
+            if level is not None and request.t_k < level[1]:
+                lo, hi = level
+                return answer | {
+                    "attachment_state": "uncertain",
+                    "evolution": "supported",
+                    "release_interval_s": [max(0.0, lo - request.t_k), hi - request.t_k],
+                    "motion": "level; a fixture like it falls within the fitted window",
+                }
             return answer | {
                 "attachment_state": "secure",
                 "evolution": "supported",
