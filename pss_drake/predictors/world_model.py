@@ -128,9 +128,7 @@ class ReleasePrior:
         raw["interval"] = list(self.interval)
         raw["gaps"] = list(self.gaps)
         raw["seeds"] = list(self.seeds)
-        raw["level_interval"] = (
-            None if self.level_interval is None else list(self.level_interval)
-        )
+        raw["level_interval"] = None if self.level_interval is None else list(self.level_interval)
         raw["fall_times"] = list(self.fall_times)
         return raw
 
