@@ -1,16 +1,21 @@
 """Conformal occupancy: split conformal calibration of position errors over a fixed index set.
 
 The *index set* (:class:`IndexSet`) is every (object, observation time ``t_k``, future time
-``s``) the guarantee covers; the scenario picks its grids (:func:`index_set_config`): for the
-ceiling fixture observation times on a 0.05 s grid from 0.75 s and the 80 future times
-0.1 … 8 s, for the routes (stack, dominoes) a 0.1 s grid and the five knots 0.5 … 2.5 s.
+``s``) the guarantee covers, up to the episode's end (``t_k + s ≤ horizon``); the scenario
+picks its grids (:func:`index_set_config`). The paper observes on a 0.05 s (ceiling) or
+0.1 s (routes) grid; pss-drake's :class:`~pss_drake.systems.predictor.EventPredictor` asks
+at 1 Hz from 1 s, so its index set holds those observation times, with the 80 future times
+0.1 … 8 s for the ceiling fixture and the five knots 0.5 … 2.5 s for the routes (stack,
+dominoes). A guarantee at observation times that never occur buys nothing and costs 20x the
+predictor calls per calibration trajectory.
 
 Errors are organised as ``errors[c, j, o, f]`` (trajectory c; object j, observation time o,
 future time f, in index-set order), see :func:`position_errors` for what one entry is; NaN
-or inf marks a missing or failed prediction.
+or inf marks a missing or failed prediction; entries past the horizon are ignored.
 
 - ``sigma_j(s; t_k)``: the normaliser, the largest training error at that index (finite
-  errors only), floored at :data:`SIGMA_FLOOR` (:func:`sigma_table`).
+  errors only), floored at :data:`SIGMA_FLOOR` (:func:`sigma_table`); past the horizon,
+  the largest of the same object and future time (only looked up after an episode's end).
 - ``R_c = max ‖p − p̂‖ / sigma`` over the index set, +∞ if any entry is missing
   (:func:`scores`).
 - ``q_hat``: the ⌈(N+1)(1−δ)⌉-th smallest of ``{R_1 … R_N, +∞}`` (:func:`q_hat`); with
@@ -20,7 +25,11 @@ or inf marks a missing or failed prediction.
   prediction (:func:`predicted_occupancy`); an invalid or missing prediction, or
   ``q_hat = ∞``, is the whole plane.
 
-A :class:`Calibration` is saved as a versioned JSON file (:func:`save_calibration`,
+A :class:`CalibrationSet` calibrates several index sets (one per scenario) with one joint
+``q_hat``: each trajectory belongs to one part and scores on its part's index set, and the
+scores of all parts give the quantile, so the guarantee holds over the mixture of scenarios
+the trajectories were drawn from. :meth:`CalibrationSet.part` is one scenario's
+:class:`Calibration`. A set is saved as a versioned JSON file (:func:`save_calibration`,
 :func:`load_calibration`).
 """
 
@@ -66,7 +75,7 @@ The nodes next to a disk node carry real disks (:func:`~pss_drake.motion.disk_no
 interpolated disk only moves towards the parked centre while the object is high."""
 CALIBRATION_SCHEMA = "pss-drake-calibration"
 """The ``schema`` field of a calibration file."""
-CALIBRATION_VERSION = 1
+CALIBRATION_VERSION = 2
 """The version of the calibration file layout this code reads and writes."""
 _INF = "inf"
 """+∞ in a calibration file (JSON has no infinity)."""
@@ -87,6 +96,8 @@ class IndexSetConfig:
     observation_stop: float
     observation_step: float
     future_times: tuple[float, ...]
+    horizon: float | None = None
+    """Entries with ``t_k + s`` past this are not in the index set [s] (None: all are)."""
 
     def observation_times(self) -> np.ndarray:
         n = int(round((self.observation_stop - self.observation_start) / self.observation_step))
@@ -95,22 +106,23 @@ class IndexSetConfig:
 
 
 CEILING_INDEX = IndexSetConfig(
-    observation_start=0.75,
-    observation_stop=20.0,
-    observation_step=0.05,
+    observation_start=1.0,
+    observation_stop=19.0,
+    observation_step=1.0,
     future_times=tuple(round(0.1 * k, TIME_DECIMALS) for k in range(1, 81)),
+    horizon=20.0,
 )
-"""Ceiling fixture (paper): observations on a 0.05 s grid from 0.75 s, 80 future times
-0.1 … 8 s. The grid runs to the episode's end (20 s), so calibration runs must simulate 8 s
-past it for the true positions."""
+"""Ceiling fixture: the predictor's observations 1 … 19 s (1 Hz from 1 s), the paper's 80
+future times 0.1 … 8 s, within the 20 s episode."""
 ROUTE_INDEX = IndexSetConfig(
-    observation_start=0.0,
-    observation_stop=14.0,
-    observation_step=0.1,
+    observation_start=1.0,
+    observation_stop=13.0,
+    observation_step=1.0,
     future_times=DISPLACEMENT_DT,
+    horizon=14.0,
 )
-"""Stack and dominoes (paper): observations on a 0.1 s grid over the 14 s episode, the five
-knots 0.5 … 2.5 s."""
+"""Stack and dominoes: the predictor's observations 1 … 13 s, the five knots 0.5 … 2.5 s,
+within the 14 s episode."""
 
 
 def index_set_config(scenario: str) -> IndexSetConfig:
@@ -148,6 +160,8 @@ class IndexSet:
     object_ids: tuple[str, ...]
     observation_times: np.ndarray
     future_times: np.ndarray
+    horizon: float | None = None
+    """Entries with ``t_k + s`` past this [s] are not in the set (None: every entry is)."""
 
     def __post_init__(self) -> None:
         ids = tuple(str(i) for i in self.object_ids)
@@ -157,6 +171,14 @@ class IndexSet:
         fut = _strictly_increasing(self.future_times, "IndexSet.future_times")
         if fut[0] <= 0.0:
             raise CalibrationError("IndexSet.future_times must be positive")
+        if self.horizon is not None:
+            horizon = float(self.horizon)
+            if not (math.isfinite(horizon) and horizon >= obs[0] + fut[0]):
+                raise CalibrationError(
+                    f"IndexSet.horizon {self.horizon} must be finite and leave at least one "
+                    f"entry (the first is at {obs[0] + fut[0]} s)"
+                )
+            object.__setattr__(self, "horizon", horizon)
         for a in (obs, fut):
             a.setflags(write=False)
         object.__setattr__(self, "object_ids", ids)
@@ -166,8 +188,19 @@ class IndexSet:
     @staticmethod
     def from_config(config: IndexSetConfig, object_ids: Sequence[str]) -> IndexSet:
         return IndexSet(
-            tuple(object_ids), config.observation_times(), np.array(config.future_times)
+            tuple(object_ids),
+            config.observation_times(),
+            np.array(config.future_times),
+            config.horizon,
         )
+
+    @property
+    def mask(self) -> np.ndarray:
+        """(n_obs, n_fut) bool: which (t_k, s) are in the set (``t_k + s ≤ horizon``)."""
+        grid = self.observation_times[:, None] + self.future_times[None, :]
+        if self.horizon is None:
+            return np.ones(grid.shape, dtype=bool)
+        return grid <= self.horizon + TIME_TOLERANCE
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -182,6 +215,7 @@ class IndexSet:
             "object_ids": list(self.object_ids),
             "observation_times": self.observation_times.tolist(),
             "future_times": self.future_times.tolist(),
+            "horizon": self.horizon,
         }
 
 
@@ -273,36 +307,62 @@ def _as_index_array(errors: np.ndarray, shape: tuple[int, ...], what: str) -> np
     return errors
 
 
-def sigma_table(train_errors: np.ndarray) -> np.ndarray:
+def _in_set(mask: np.ndarray | None, shape: tuple[int, ...]) -> np.ndarray:
+    """The (n_obj, n_obs, n_fut) membership of an index set's (n_obs, n_fut) ``mask``."""
+    if mask is None:
+        return np.ones(shape, dtype=bool)
+    mask = np.asarray(mask, dtype=bool)
+    if len(shape) != 3 or mask.shape != shape[1:]:
+        raise CalibrationError(f"mask {mask.shape} does not fit an index shape {shape}")
+    return np.broadcast_to(mask[None], shape)
+
+
+def sigma_table(train_errors: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
     """sigma per index: the largest finite training error, floored at :data:`SIGMA_FLOOR`.
 
     ``train_errors`` (N_train, *index_shape) [m]. Non-finite entries (missing predictions) are
-    left out. Raises :class:`CalibrationError` if an index has no finite training error.
+    left out. ``mask`` (:attr:`IndexSet.mask`) marks the (t_k, s) in the set; an entry outside
+    it gets the largest sigma of the same object and future time inside it (else of the
+    object), a conservative extension the guarantee does not cover. Raises
+    :class:`CalibrationError` if an index in the set has no finite training error.
     """
     errors = np.asarray(train_errors, dtype=float)
     if errors.ndim < 2 or errors.shape[0] == 0:
         raise CalibrationError(
             f"train_errors must be (N_train >= 1, *index_shape), got {errors.shape}"
         )
+    inside = _in_set(mask, errors.shape[1:]) if mask is not None else None
     errors = _as_index_array(errors, errors.shape[1:], "train_errors")
     finite = np.isfinite(errors)
-    if not np.all(finite.any(axis=0)):
-        n_bad = int(np.count_nonzero(~finite.any(axis=0)))
+    covered = finite.any(axis=0) | (~inside if inside is not None else False)
+    if not np.all(covered):
+        n_bad = int(np.count_nonzero(~covered))
         raise CalibrationError(
             f"{n_bad} index entries have no finite training error (every training trajectory "
             "missed them); add training trajectories or shrink the index set"
         )
-    return np.maximum(np.where(finite, errors, -np.inf).max(axis=0), SIGMA_FLOOR)
+    sigma = np.maximum(np.where(finite, errors, -np.inf).max(axis=0), SIGMA_FLOOR)
+    if inside is None:
+        return sigma
+    column = np.where(inside, sigma, -np.inf).max(axis=1, keepdims=True)  # (n_obj, 1, n_fut)
+    whole = np.where(inside, sigma, -np.inf).max(axis=(1, 2), keepdims=True)
+    extension = np.where(np.isfinite(column), column, whole)
+    return np.where(inside, sigma, np.broadcast_to(extension, sigma.shape))
 
 
-def scores(cal_errors: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+def scores(
+    cal_errors: np.ndarray, sigma: np.ndarray, mask: np.ndarray | None = None
+) -> np.ndarray:
     """``R_c = max over the index set of error / sigma`` (N,); +∞ where any entry is missing.
 
-    ``cal_errors`` (N, *sigma.shape) [m], ``sigma`` (*index_shape) [m].
+    ``cal_errors`` (N, *sigma.shape) [m], ``sigma`` (*index_shape) [m]; ``mask``
+    (:attr:`IndexSet.mask`): entries outside the set are ignored.
     """
     sigma = np.asarray(sigma, dtype=float)
+    inside = _in_set(mask, sigma.shape)
     errors = _as_index_array(cal_errors, sigma.shape, "cal_errors")
     ratio = np.where(np.isfinite(errors), errors / sigma, np.inf)
+    ratio = np.where(inside[None], ratio, 0.0)
     return ratio.reshape(errors.shape[0], -1).max(axis=1, initial=0.0)
 
 
@@ -343,10 +403,19 @@ def clopper_pearson(k: int, n: int, confidence: float = 0.95) -> tuple[float, fl
 
 
 def empirical_coverage(
-    test_errors: np.ndarray, sigma: np.ndarray, q_hat: float, confidence: float = 0.95
+    test_errors: np.ndarray,
+    sigma: np.ndarray,
+    q_hat: float,
+    confidence: float = 0.95,
+    mask: np.ndarray | None = None,
 ) -> Coverage:
     """Fraction of test trajectories within ``q_hat·sigma`` at every index (score ≤ q_hat)."""
-    r = scores(test_errors, sigma)
+    return coverage_of_scores(scores(test_errors, sigma, mask), q_hat, confidence)
+
+
+def coverage_of_scores(r: np.ndarray, q_hat: float, confidence: float = 0.95) -> Coverage:
+    """Fraction of test scores ``r`` at most ``q_hat``, with a Clopper–Pearson interval."""
+    r = np.asarray(r, dtype=float).ravel()
     if r.size == 0:
         raise CalibrationError("empirical_coverage needs at least one test trajectory")
     k = int(np.count_nonzero(r <= q_hat))
@@ -441,8 +510,8 @@ def calibrate(
     ``train_errors`` (N_train, *index_set.shape), ``cal_errors`` (N_cal, *index_set.shape) [m].
     """
     train = _as_index_array(train_errors, index_set.shape, "train_errors")
-    sigma = sigma_table(train)
-    r = scores(cal_errors, sigma)
+    sigma = sigma_table(train, index_set.mask)
+    r = scores(cal_errors, sigma, index_set.mask)
     return Calibration(
         index_set=index_set,
         sigma=sigma,
@@ -452,6 +521,122 @@ def calibrate(
         n_train=train.shape[0],
         settings=dict(settings or {}),
         created=_creation_info(),
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class CalibrationSet:
+    """Several index sets (``parts``, e.g. one per scenario) calibrated with one joint q_hat.
+
+    - ``index_sets`` / ``sigma``: per part its :class:`IndexSet` and sigma table [m].
+    - ``scores``: per part the scores of its calibration trajectories (each trajectory
+      belongs to one part); the joint list of all of them gives ``q_hat``.
+    - ``n_train``: per part the training trajectories its sigma came from.
+    """
+
+    index_sets: Mapping[str, IndexSet]
+    sigma: Mapping[str, np.ndarray]
+    scores: Mapping[str, np.ndarray]
+    q_hat: float
+    delta: float
+    n_train: Mapping[str, int]
+    settings: Mapping[str, Any] = field(default_factory=dict)
+    created: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        names = tuple(self.index_sets)
+        if not names:
+            raise CalibrationError("a calibration set needs at least one part")
+        for what, table in (("sigma", self.sigma), ("scores", self.scores)):
+            if tuple(table) != names:
+                raise CalibrationError(
+                    f"{what} has parts {tuple(table)}, the index sets {names}"
+                )
+        if set(self.n_train) != set(names):
+            raise CalibrationError(f"n_train has parts {tuple(self.n_train)}, expected {names}")
+        parts = {}
+        for name in names:
+            # Validates each part's sigma, scores and q_hat against the joint scores.
+            parts[name] = Calibration(
+                index_set=self.index_sets[name],
+                sigma=self.sigma[name],
+                scores=self.all_scores(),
+                q_hat=self.q_hat,
+                delta=self.delta,
+                n_train=int(self.n_train[name]),
+                settings={**self.settings, "part": name},
+                created=self.created,
+            )
+        object.__setattr__(self, "_parts", parts)
+        object.__setattr__(self, "q_hat", float(self.q_hat))
+
+    def all_scores(self) -> np.ndarray:
+        """Every calibration score, part after part (N_cal,)."""
+        return np.concatenate([np.asarray(self.scores[k], dtype=float) for k in self.index_sets])
+
+    @property
+    def parts(self) -> tuple[str, ...]:
+        return tuple(self.index_sets)
+
+    @property
+    def n_cal(self) -> int:
+        return self.all_scores().size
+
+    def part(self, name: str) -> Calibration:
+        """One part's :class:`Calibration` (its sigma, the joint scores and q_hat)."""
+        if name not in self._parts:
+            raise CalibrationError(f"no calibrated part {name!r}; the set has {self.parts}")
+        return self._parts[name]
+
+
+def calibrate_set(
+    train_errors: Mapping[str, np.ndarray],
+    cal_errors: Mapping[str, np.ndarray],
+    index_sets: Mapping[str, IndexSet],
+    *,
+    delta: float = DELTA,
+    settings: Mapping[str, Any] | None = None,
+) -> CalibrationSet:
+    """sigma per part from its training errors, the scores of each part's calibration
+    trajectories on its own index set, and one q_hat of all the scores.
+
+    ``train_errors[name]`` (N_train_k, *index_sets[name].shape), ``cal_errors[name]``
+    (N_cal_k, …) [m]; a part may have no calibration trajectories (an empty array)."""
+    sigma, r, n_train = {}, {}, {}
+    for name, index_set in index_sets.items():
+        if name not in train_errors or name not in cal_errors:
+            raise CalibrationError(f"part {name!r} has no training or calibration errors")
+        train = _as_index_array(train_errors[name], index_set.shape, f"train_errors[{name!r}]")
+        sigma[name] = sigma_table(train, index_set.mask)
+        cal = np.asarray(cal_errors[name], dtype=float).reshape(-1, *index_set.shape)
+        r[name] = scores(cal, sigma[name], index_set.mask)
+        n_train[name] = train.shape[0]
+    joint = np.concatenate(list(r.values()))
+    return CalibrationSet(
+        index_sets=dict(index_sets),
+        sigma=sigma,
+        scores=r,
+        q_hat=q_hat(joint, delta),
+        delta=delta,
+        n_train=n_train,
+        settings=dict(settings or {}),
+        created=_creation_info(),
+    )
+
+
+def as_set(cal: Calibration | CalibrationSet, name: str = "default") -> CalibrationSet:
+    """A single :class:`Calibration` as a one-part set named ``name``."""
+    if isinstance(cal, CalibrationSet):
+        return cal
+    return CalibrationSet(
+        index_sets={name: cal.index_set},
+        sigma={name: cal.sigma},
+        scores={name: cal.scores},
+        q_hat=cal.q_hat,
+        delta=cal.delta,
+        n_train={name: cal.n_train},
+        settings=dict(cal.settings),
+        created=dict(cal.created),
     )
 
 
@@ -467,24 +652,64 @@ def _decode(value: Any, what: str) -> float:
     return float(value)
 
 
-def calibration_to_dict(cal: Calibration) -> dict[str, Any]:
-    """The JSON document of a calibration (see :func:`save_calibration`)."""
+def calibration_to_dict(cal: Calibration | CalibrationSet) -> dict[str, Any]:
+    """The JSON document of a calibration set (see :func:`save_calibration`)."""
+    cal = as_set(cal)
     return {
         "schema": CALIBRATION_SCHEMA,
         "version": CALIBRATION_VERSION,
         "created": dict(cal.created),
         "settings": dict(cal.settings),
         "delta": cal.delta,
-        "n_train": cal.n_train,
         "n_cal": cal.n_cal,
-        "index_set": cal.index_set.to_dict(),
-        "sigma": cal.sigma.tolist(),
-        "scores": [_encode(r) for r in cal.scores],
         "q_hat": _encode(cal.q_hat),
+        "parts": {
+            name: {
+                "n_train": int(cal.n_train[name]),
+                "index_set": cal.index_sets[name].to_dict(),
+                "sigma": np.asarray(cal.sigma[name]).tolist(),
+                "scores": [_encode(r) for r in cal.scores[name]],
+            }
+            for name in cal.parts
+        },
     }
 
 
-def calibration_from_dict(raw: Any, source: str = "calibration") -> Calibration:
+def _read_part(name: str, raw: Any, source: str, redo: str) -> tuple[IndexSet, np.ndarray, Any]:
+    where = f"{source}: part {name!r}"
+    if not isinstance(raw, Mapping):
+        raise CalibrationError(f"{where}: expected an object")
+    missing = [k for k in ("n_train", "index_set", "sigma", "scores") if k not in raw]
+    if missing:
+        raise CalibrationError(f"{where}: missing fields {missing}; {redo}")
+    try:
+        index = raw["index_set"]
+        index_set = IndexSet(
+            tuple(index["object_ids"]),
+            index["observation_times"],
+            index["future_times"],
+            index.get("horizon"),
+        )
+        sigma = np.asarray(raw["sigma"], dtype=float)
+    except (KeyError, TypeError, ValueError) as error:
+        raise CalibrationError(f"{where}: malformed index set or sigma ({error}); {redo}") from None
+    if sigma.shape != index_set.shape:
+        raise CalibrationError(
+            f"{where}: sigma has shape {sigma.shape} but the index set is {index_set.shape}; "
+            f"{redo}"
+        )
+    if not np.all(np.isfinite(sigma)):
+        raise CalibrationError(f"{where}: sigma contains non-finite values; {redo}")
+    if not isinstance(raw["scores"], list):
+        raise CalibrationError(f"{where}: scores must be a list")
+    r = np.array([_decode(v, f"{where}: scores[{i}]") for i, v in enumerate(raw["scores"])])
+    n_train = raw["n_train"]
+    if isinstance(n_train, bool) or not isinstance(n_train, int):
+        raise CalibrationError(f"{where}: n_train must be an integer, got {n_train!r}")
+    return index_set, sigma, (r, n_train)
+
+
+def calibration_from_dict(raw: Any, source: str = "calibration") -> CalibrationSet:
     """Validate a calibration document; raises :class:`CalibrationError` saying what is wrong."""
     redo = "recalibrate with `pss-drake calibrate`"
     if not isinstance(raw, Mapping):
@@ -499,43 +724,27 @@ def calibration_from_dict(raw: Any, source: str = "calibration") -> Calibration:
             f"{source}: calibration file version {raw.get('version')!r}, this code reads "
             f"version {CALIBRATION_VERSION}; {redo}"
         )
-    required = ("created", "settings", "delta", "n_train", "n_cal", "index_set", "sigma")
-    missing = [k for k in (*required, "scores", "q_hat") if k not in raw]
+    required = ("created", "settings", "delta", "n_cal", "q_hat", "parts")
+    missing = [k for k in required if k not in raw]
     if missing:
         raise CalibrationError(f"{source}: missing fields {missing}; {redo}")
-    try:
-        index = raw["index_set"]
-        index_set = IndexSet(
-            tuple(index["object_ids"]), index["observation_times"], index["future_times"]
+    if not isinstance(raw["parts"], Mapping) or not raw["parts"]:
+        raise CalibrationError(f"{source}: parts must be a non-empty object; {redo}")
+    index_sets, sigma, scores_, n_train = {}, {}, {}, {}
+    for name, part in raw["parts"].items():
+        index_sets[name], sigma[name], (scores_[name], n_train[name]) = _read_part(
+            name, part, source, redo
         )
-        sigma = np.asarray(raw["sigma"], dtype=float)
-    except (KeyError, TypeError, ValueError) as error:
-        raise CalibrationError(
-            f"{source}: malformed index set or sigma ({error}); {redo}"
-        ) from None
-    if sigma.shape != index_set.shape:
-        raise CalibrationError(
-            f"{source}: sigma has shape {sigma.shape} but the index set is {index_set.shape}; "
-            f"{redo}"
-        )
-    if not np.all(np.isfinite(sigma)):
-        raise CalibrationError(f"{source}: sigma contains non-finite values; {redo}")
-    if not isinstance(raw["scores"], list):
-        raise CalibrationError(f"{source}: scores must be a list")
-    r = np.array([_decode(v, f"{source}: scores[{i}]") for i, v in enumerate(raw["scores"])])
-    if raw["n_cal"] != r.size:
-        raise CalibrationError(f"{source}: n_cal is {raw['n_cal']} but {r.size} scores are stored")
-    delta = _decode(raw["delta"], f"{source}: delta")
-    n_train = raw["n_train"]
-    if isinstance(n_train, bool) or not isinstance(n_train, int):
-        raise CalibrationError(f"{source}: n_train must be an integer, got {n_train!r}")
+    n_cal = sum(r.size for r in scores_.values())
+    if raw["n_cal"] != n_cal:
+        raise CalibrationError(f"{source}: n_cal is {raw['n_cal']} but {n_cal} scores are stored")
     try:
-        return Calibration(
-            index_set=index_set,
+        return CalibrationSet(
+            index_sets=index_sets,
             sigma=sigma,
-            scores=r,
+            scores=scores_,
             q_hat=_decode(raw["q_hat"], f"{source}: q_hat"),
-            delta=delta,
+            delta=_decode(raw["delta"], f"{source}: delta"),
             n_train=n_train,
             settings=raw["settings"],
             created=raw["created"],
@@ -544,8 +753,9 @@ def calibration_from_dict(raw: Any, source: str = "calibration") -> Calibration:
         raise CalibrationError(f"{source}: {error}; {redo}") from None
 
 
-def save_calibration(path: str | Path, cal: Calibration) -> Path:
-    """Write ``cal`` as a versioned JSON file (+∞ written as ``"inf"``); returns the path."""
+def save_calibration(path: str | Path, cal: Calibration | CalibrationSet) -> Path:
+    """Write a calibration set (or one calibration, as a one-part set) as a versioned JSON
+    file (+∞ written as ``"inf"``); returns the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     text = json.dumps(calibration_to_dict(cal), allow_nan=False)
@@ -555,7 +765,7 @@ def save_calibration(path: str | Path, cal: Calibration) -> Path:
     return path
 
 
-def load_calibration(path: str | Path) -> Calibration:
+def load_calibration(path: str | Path) -> CalibrationSet:
     """Read and validate a calibration file (schema, version, shapes, finite sigma, q_hat)."""
     path = Path(path)
     try:

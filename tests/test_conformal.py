@@ -18,8 +18,10 @@ from pss_drake.conformal import (
     SIGMA_FLOOR,
     Calibration,
     CalibrationError,
+    CalibrationSet,
     IndexSet,
     calibrate,
+    calibrate_set,
     calibration_to_dict,
     clopper_pearson,
     empirical_coverage,
@@ -122,6 +124,30 @@ def test_sigma_is_the_largest_finite_training_error_floored():
         sigma_table(np.array([[-1.0, 1.0]]))
 
 
+def test_entries_outside_the_index_set_are_ignored_and_extended():
+    index = IndexSet(("a", "b"), np.array([1.0, 2.0, 3.0]), np.array([0.5, 1.0]), horizon=3.5)
+    mask = index.mask  # (1, 0.5) … (3, 0.5) in; (3, 1.0) out
+    assert mask.tolist() == [[True, True], [True, True], [True, False]]
+    rng = np.random.default_rng(0)
+    train = rng.uniform(0.1, 1.0, size=(20, *index.shape))
+    train[:, :, 2, 1] = np.nan  # never observable: no truth past the horizon
+    sigma = sigma_table(train, mask)
+    inside = np.where(np.isnan(train), -np.inf, train).max(axis=0)
+    np.testing.assert_array_equal(sigma[:, :2], inside[:, :2])
+    # Outside: the largest of the same object and future time inside the set.
+    np.testing.assert_array_equal(sigma[:, 2, 1], inside[:, :2, 1].max(axis=1))
+    errors = rng.uniform(0.0, 1.0, size=(4, *index.shape))
+    errors[:, :, 2, 1] = 1e6  # outside the set: no effect on the score
+    errors[3, 0, 0, 0] = np.inf
+    expected = np.where(mask[None, None], errors / sigma, 0.0).reshape(4, -1).max(axis=1)
+    np.testing.assert_array_equal(scores(errors, sigma, mask), expected)
+    assert scores(errors, sigma, mask)[3] == np.inf
+    with pytest.raises(CalibrationError, match="does not fit"):
+        scores(errors, sigma, mask[:, :1])
+    with pytest.raises(CalibrationError, match="horizon"):
+        IndexSet(("a",), np.array([1.0]), np.array([0.5]), horizon=1.2)
+
+
 @settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1))
 def test_scores_are_the_max_normalised_error(seed):
@@ -208,14 +234,18 @@ def test_clopper_pearson_edges_and_known_value():
 
 
 def test_index_sets_of_the_scenarios():
+    # The predictor's observation times (1 Hz from 1 s) within the episode.
     ceiling = IndexSet.from_config(index_set_config("ceiling"), ["panel"])
-    assert ceiling.observation_times[0] == 0.75
-    np.testing.assert_allclose(np.diff(ceiling.observation_times), 0.05, atol=1e-9)
+    np.testing.assert_array_equal(ceiling.observation_times, np.arange(1.0, 20.0))
     assert ceiling.future_times.size == 80 and ceiling.future_times[-1] == 8.0
-    assert ceiling.shape == (1, 386, 80)
+    assert ceiling.shape == (1, 19, 80) and ceiling.horizon == 20.0
     route = IndexSet.from_config(index_set_config("dominoes"), ["a", "b"])
     np.testing.assert_array_equal(route.future_times, [0.5, 1.0, 1.5, 2.0, 2.5])
-    np.testing.assert_allclose(np.diff(route.observation_times), 0.1, atol=1e-9)
+    np.testing.assert_array_equal(route.observation_times, np.arange(1.0, 14.0))
+    # Entries past the episode's end are not in the set.
+    mask = route.mask
+    assert mask[:11].all() and mask[12].tolist() == [True, True, False, False, False]
+    assert ceiling.mask.sum() == sum(min(80, round((20 - t) / 0.1)) for t in range(1, 20))
     assert index_set_config("stack") is ROUTE_INDEX and index_set_config("ceiling") is CEILING_INDEX
     with pytest.raises(ValueError, match="no conformal index set"):
         index_set_config("kitchen")
@@ -263,17 +293,51 @@ def test_calibrate_and_file_round_trip(tmp_path):
     assert cal.n_train == 50 and cal.n_cal == 40 and cal.scores[5] == np.inf
     assert cal.q_hat == q_hat(scores(cal_errors, sigma_table(train)), 0.1)
     path = save_calibration(tmp_path / "cal" / "ceiling.json", cal)
-    loaded = load_calibration(path)
+    loaded = load_calibration(path).part("default")
     np.testing.assert_array_equal(loaded.sigma, cal.sigma)
     np.testing.assert_array_equal(loaded.scores, cal.scores)
     np.testing.assert_array_equal(loaded.index_set.observation_times, [1.0, 1.05])
     assert loaded.q_hat == cal.q_hat and loaded.delta == 0.1 and loaded.n_train == 50
-    assert loaded.settings == {"scenario": "ceiling"} and "utc" in loaded.created
+    assert loaded.settings["scenario"] == "ceiling" and "utc" in loaded.created
     assert json.loads(path.read_text())["version"] == CALIBRATION_VERSION
     # q_hat = ∞ round-trips too.
     small = calibrate(train, cal_errors[:5], index, delta=0.05)
     assert small.q_hat == math.inf
     assert load_calibration(save_calibration(tmp_path / "small.json", small)).q_hat == math.inf
+
+
+def test_calibration_set_has_one_joint_q_hat_over_its_parts(tmp_path):
+    rng = np.random.default_rng(5)
+    ceiling = IndexSet(("panel",), np.array([1.0, 2.0]), np.array([0.5, 1.0]), horizon=2.5)
+    route = IndexSet(("ball", "slab0"), np.array([1.0]), np.array([0.5, 1.0, 1.5]))
+    train = {
+        "ceiling": _rayleigh(rng, np.full(ceiling.shape, 0.3), 30),
+        "route": _rayleigh(rng, np.full(route.shape, 0.1), 30),
+    }
+    cal_errors = {
+        "ceiling": _rayleigh(rng, np.full(ceiling.shape, 0.3), 25),
+        "route": _rayleigh(rng, np.full(route.shape, 0.1), 15),
+    }
+    parts = {"ceiling": ceiling, "route": route}
+    cal = calibrate_set(train, cal_errors, parts, delta=0.1, settings={"predictor": "x"})
+    assert cal.parts == ("ceiling", "route") and cal.n_cal == 40
+    joint = np.concatenate(
+        [scores(cal_errors[k], sigma_table(train[k], parts[k].mask), parts[k].mask) for k in parts]
+    )
+    assert cal.q_hat == q_hat(joint, 0.1)
+    part = cal.part("route")
+    assert isinstance(part, Calibration) and part.q_hat == cal.q_hat and part.n_cal == 40
+    np.testing.assert_array_equal(part.sigma, sigma_table(train["route"]))
+    assert part.settings["part"] == "route" and part.settings["predictor"] == "x"
+    with pytest.raises(CalibrationError, match="no calibrated part"):
+        cal.part("kitchen")
+    loaded = load_calibration(save_calibration(tmp_path / "set.json", cal))
+    assert isinstance(loaded, CalibrationSet) and loaded.parts == cal.parts
+    assert loaded.index_sets["ceiling"].horizon == 2.5
+    for k in parts:
+        np.testing.assert_array_equal(loaded.sigma[k], cal.sigma[k])
+        np.testing.assert_array_equal(loaded.scores[k], cal.scores[k])
+    assert loaded.q_hat == cal.q_hat and loaded.n_train == {"ceiling": 30, "route": 30}
 
 
 def _corrupt(tmp_path, edit, name="bad.json"):
@@ -284,17 +348,23 @@ def _corrupt(tmp_path, edit, name="bad.json"):
     return path
 
 
+def _part(raw):
+    return raw["parts"]["default"]
+
+
 @pytest.mark.parametrize(
     "edit, message",
     [
         (lambda r: r.update(version=CALIBRATION_VERSION + 1), "version"),
         (lambda r: r.update(schema="something-else"), "not a calibration file"),
-        (lambda r: r["sigma"].pop(), "shape"),
-        (lambda r: r["sigma"][0][0].__setitem__(0, None), "non-finite"),
+        (lambda r: _part(r)["sigma"].pop(), "shape"),
+        (lambda r: _part(r)["sigma"][0][0].__setitem__(0, None), "non-finite"),
         (lambda r: r.update(q_hat=1.5), "does not match"),
         (lambda r: r.update(n_cal=7), "n_cal"),
-        (lambda r: r.pop("scores"), "missing fields"),
-        (lambda r: r["index_set"].update(future_times=[0.5, 0.1, 1.0, 2.5]), "increasing"),
+        (lambda r: _part(r).pop("scores"), "missing fields"),
+        (lambda r: r.pop("parts"), "missing fields"),
+        (lambda r: r.update(parts={}), "non-empty"),
+        (lambda r: _part(r)["index_set"].update(future_times=[0.5, 0.1, 1.0, 2.5]), "increasing"),
     ],
 )
 def test_load_refuses_bad_files(tmp_path, edit, message):
@@ -304,7 +374,7 @@ def test_load_refuses_bad_files(tmp_path, edit, message):
 
 def test_load_refuses_nan_and_non_json(tmp_path):
     raw = calibration_to_dict(_calibration())
-    raw["sigma"][0][0][0] = float("nan")
+    _part(raw)["sigma"][0][0][0] = float("nan")
     path = tmp_path / "nan.json"
     path.write_text(json.dumps(raw))  # writes a bare NaN
     with pytest.raises(CalibrationError, match="non-finite"):
