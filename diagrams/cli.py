@@ -12,6 +12,10 @@ COMMANDS = {
     "walk": ("pss_drake.diagrams.walk", "the Go1 walks a velocity profile; writes a replay"),
     "cases": ("pss_drake.diagrams.cases_cli", "list, regenerate and probe the base cases"),
     "episode": ("pss_drake.diagrams.episode_cli", "run one episode and print its row"),
+    "calibrate": (
+        "pss_drake.diagrams.calibrate_cli",
+        "conformal calibration from fresh-seed trajectories; --coverage on held-out ones",
+    ),
     "benchmark": ("pss_drake.diagrams.benchmark_cli", "run many episodes (resumable)"),
     "summarize": ("pss_drake.diagrams.summary", "safe rates with intervals, table, chart"),
 }

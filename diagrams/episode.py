@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 from pydrake.systems.analysis import Simulator
-from pydrake.systems.framework import Diagram, DiagramBuilder, EventStatus, LeafSystem
+from pydrake.systems.framework import Context, Diagram, DiagramBuilder, EventStatus, LeafSystem
 from pydrake.systems.primitives import ConstantVectorSource, Demultiplexer, Multiplexer
 
 from pss_drake.cbf import FilterConfig
@@ -327,9 +327,14 @@ def software_versions() -> dict[str, str]:
 
 
 def run_episode(
-    episode: Episode, *, horizon: float | None = None, stop_at_goal: bool = True
+    episode: Episode,
+    *,
+    horizon: float | None = None,
+    stop_at_goal: bool = True,
+    on_finish: Callable[[Context], None] | None = None,
 ) -> dict:
-    """Simulate an episode and return its result row."""
+    """Simulate an episode and return its result row. ``on_finish`` is called with the
+    root context at the end (to read loggers or final states)."""
     case = episode.case
     horizon = case.horizon if horizon is None else horizon
     simulator = Simulator(episode.diagram)
@@ -352,6 +357,8 @@ def run_episode(
     simulator.Initialize()
     simulator.AdvanceTo(horizon)
     wall = time.perf_counter() - start
+    if on_finish is not None:
+        on_finish(root)
     sim_time = root.get_time()
     row = {
         "case_id": f"{case.case_id}_p{episode.pose.index}",

@@ -6,10 +6,11 @@ from pss_drake.scenarios.base import CaseSpec
 
 from .episode import BASELINES, Episode, build_episode
 
-METHODS = (*BASELINES, "pss_no_conformal", "pss_oracle")
-"""Methods available in this version. ``pss_no_conformal`` is the PSS chain (camera, tracker,
-world-model predictor) without the conformal margin; ``pss_oracle`` the same chain with
-privileged future positions (an upper-bound ablation). pss (calibrated) and omnivla follow."""
+METHODS = (*BASELINES, "pss", "pss_no_conformal", "pss_oracle")
+"""Methods available in this version. ``pss`` is the PSS chain (camera, tracker, world-model
+predictor) with the shipped conformal calibration; ``pss_no_conformal`` the same predictions
+without the conformal margin; ``pss_oracle`` the chain with privileged future positions (an
+upper-bound ablation, never a PSS result)."""
 
 
 def build_method_episode(
@@ -22,6 +23,10 @@ def build_method_episode(
         from .pss import build_pss_oracle_episode
 
         return build_pss_oracle_episode(case, pose_index=pose_index, meshcat=meshcat)
+    if method == "pss":
+        from .pss import build_pss_episode
+
+        return build_pss_episode(case, pose_index=pose_index, meshcat=meshcat)
     if method == "pss_no_conformal":
         from .pss import build_pss_no_conformal_episode
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from pss_drake.conformal import Calibration
+from pss_drake.conformal import Calibration, CalibrationSet, shipped_calibration
 from pss_drake.predictors.base import Predictor
 from pss_drake.predictors.oracle import OraclePredictor
 from pss_drake.predictors.world_model import WorldModelPredictor
@@ -107,4 +107,28 @@ def build_pss_no_conformal_episode(case: CaseSpec, *, pose_index: int = 0, meshc
         pose_index=pose_index,
         meshcat=meshcat,
         perception=pss_perception(world_model_predictor),
+    )
+
+
+def build_pss_episode(
+    case: CaseSpec,
+    *,
+    pose_index: int = 0,
+    meshcat=None,
+    calibration: CalibrationSet | None = None,
+    latency: float = 0.0,
+) -> Episode:
+    """``pss``: camera, tracker, the world-model predictor at 1 Hz and the conformal
+    occupancy with the calibrated margin ``rho = q_hat sigma`` of the case's scenario
+    (``calibration`` None: the shipped one, :func:`~pss_drake.conformal.shipped_calibration`),
+    filtered by the Backup CBF. ``latency`` delays each answer (keeping its ``t_k``)."""
+    calibration = calibration if calibration is not None else shipped_calibration()
+    return build_episode(
+        case,
+        "pss",
+        pose_index=pose_index,
+        meshcat=meshcat,
+        perception=pss_perception(
+            world_model_predictor, calibration=calibration.part(case.scenario), latency=latency
+        ),
     )

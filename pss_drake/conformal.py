@@ -78,6 +78,9 @@ CALIBRATION_SCHEMA = "pss-drake-calibration"
 CALIBRATION_VERSION = 2
 """The version of the calibration file layout this code reads and writes."""
 _INF = "inf"
+SHIPPED_CALIBRATION = "calibration.json"
+"""The calibration the ``pss`` method uses, package data of :mod:`pss_drake.models`, made by
+``pss-drake calibrate --out models/calibration.json``."""
 """+∞ in a calibration file (JSON has no infinity)."""
 
 
@@ -322,9 +325,10 @@ def sigma_table(train_errors: np.ndarray, mask: np.ndarray | None = None) -> np.
 
     ``train_errors`` (N_train, *index_shape) [m]. Non-finite entries (missing predictions) are
     left out. ``mask`` (:attr:`IndexSet.mask`) marks the (t_k, s) in the set; an entry outside
-    it gets the largest sigma of the same object and future time inside it (else of the
-    object), a conservative extension the guarantee does not cover. Raises
-    :class:`CalibrationError` if an index in the set has no finite training error.
+    it, or inside it without any finite training error (every training trajectory left it
+    uncovered), gets the largest sigma of the same object and future time (else of the
+    object), a conservative extension. Raises :class:`CalibrationError` if an index has no
+    finite training error and there is no mask, or an object has none anywhere in the set.
     """
     errors = np.asarray(train_errors, dtype=float)
     if errors.ndim < 2 or errors.shape[0] == 0:
@@ -334,9 +338,9 @@ def sigma_table(train_errors: np.ndarray, mask: np.ndarray | None = None) -> np.
     inside = _in_set(mask, errors.shape[1:]) if mask is not None else None
     errors = _as_index_array(errors, errors.shape[1:], "train_errors")
     finite = np.isfinite(errors)
-    covered = finite.any(axis=0) | (~inside if inside is not None else False)
-    if not np.all(covered):
-        n_bad = int(np.count_nonzero(~covered))
+    seen = finite.any(axis=0)
+    if inside is None and not np.all(seen):
+        n_bad = int(np.count_nonzero(~seen))
         raise CalibrationError(
             f"{n_bad} index entries have no finite training error (every training trajectory "
             "missed them); add training trajectories or shrink the index set"
@@ -344,15 +348,19 @@ def sigma_table(train_errors: np.ndarray, mask: np.ndarray | None = None) -> np.
     sigma = np.maximum(np.where(finite, errors, -np.inf).max(axis=0), SIGMA_FLOOR)
     if inside is None:
         return sigma
-    column = np.where(inside, sigma, -np.inf).max(axis=1, keepdims=True)  # (n_obj, 1, n_fut)
-    whole = np.where(inside, sigma, -np.inf).max(axis=(1, 2), keepdims=True)
+    known = inside & seen
+    if not np.all(known.any(axis=(1, 2))):
+        raise CalibrationError(
+            "an object has no finite training error anywhere in the index set; add training "
+            "trajectories"
+        )
+    column = np.where(known, sigma, -np.inf).max(axis=1, keepdims=True)  # (n_obj, 1, n_fut)
+    whole = np.where(known, sigma, -np.inf).max(axis=(1, 2), keepdims=True)
     extension = np.where(np.isfinite(column), column, whole)
-    return np.where(inside, sigma, np.broadcast_to(extension, sigma.shape))
+    return np.where(known, sigma, np.broadcast_to(extension, sigma.shape))
 
 
-def scores(
-    cal_errors: np.ndarray, sigma: np.ndarray, mask: np.ndarray | None = None
-) -> np.ndarray:
+def scores(cal_errors: np.ndarray, sigma: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
     """``R_c = max over the index set of error / sigma`` (N,); +∞ where any entry is missing.
 
     ``cal_errors`` (N, *sigma.shape) [m], ``sigma`` (*index_shape) [m]; ``mask``
@@ -549,9 +557,7 @@ class CalibrationSet:
             raise CalibrationError("a calibration set needs at least one part")
         for what, table in (("sigma", self.sigma), ("scores", self.scores)):
             if tuple(table) != names:
-                raise CalibrationError(
-                    f"{what} has parts {tuple(table)}, the index sets {names}"
-                )
+                raise CalibrationError(f"{what} has parts {tuple(table)}, the index sets {names}")
         if set(self.n_train) != set(names):
             raise CalibrationError(f"n_train has parts {tuple(self.n_train)}, expected {names}")
         parts = {}
@@ -695,8 +701,7 @@ def _read_part(name: str, raw: Any, source: str, redo: str) -> tuple[IndexSet, n
         raise CalibrationError(f"{where}: malformed index set or sigma ({error}); {redo}") from None
     if sigma.shape != index_set.shape:
         raise CalibrationError(
-            f"{where}: sigma has shape {sigma.shape} but the index set is {index_set.shape}; "
-            f"{redo}"
+            f"{where}: sigma has shape {sigma.shape} but the index set is {index_set.shape}; {redo}"
         )
     if not np.all(np.isfinite(sigma)):
         raise CalibrationError(f"{where}: sigma contains non-finite values; {redo}")
@@ -768,13 +773,31 @@ def save_calibration(path: str | Path, cal: Calibration | CalibrationSet) -> Pat
 def load_calibration(path: str | Path) -> CalibrationSet:
     """Read and validate a calibration file (schema, version, shapes, finite sigma, q_hat)."""
     path = Path(path)
+    return calibration_from_text(path.read_text(), str(path))
+
+
+def calibration_from_text(text: str, source: str = "calibration") -> CalibrationSet:
+    """Parse and validate a calibration document (see :func:`load_calibration`)."""
     try:
-        raw = json.loads(path.read_text(), parse_constant=_reject_constant)
+        raw = json.loads(text, parse_constant=_reject_constant)
     except json.JSONDecodeError as error:
-        raise CalibrationError(f"{path}: not valid JSON ({error})") from None
+        raise CalibrationError(f"{source}: not valid JSON ({error})") from None
     except _NonFinite as error:
-        raise CalibrationError(f"{path}: {error}; non-finite numbers are not allowed") from None
-    return calibration_from_dict(raw, str(path))
+        raise CalibrationError(f"{source}: {error}; non-finite numbers are not allowed") from None
+    return calibration_from_dict(raw, source)
+
+
+def shipped_calibration() -> CalibrationSet:
+    """The calibration shipped with the package (:data:`SHIPPED_CALIBRATION`)."""
+    from importlib.resources import files
+
+    resource = files("pss_drake.models").joinpath(SHIPPED_CALIBRATION)
+    if not resource.is_file():
+        raise CalibrationError(
+            f"no shipped calibration ({SHIPPED_CALIBRATION} in pss_drake.models); make one "
+            "with `pss-drake calibrate --out models/calibration.json`"
+        )
+    return calibration_from_text(resource.read_text(), f"pss_drake.models/{SHIPPED_CALIBRATION}")
 
 
 class _NonFinite(ValueError):

@@ -144,6 +144,13 @@ def test_entries_outside_the_index_set_are_ignored_and_extended():
     assert scores(errors, sigma, mask)[3] == np.inf
     with pytest.raises(CalibrationError, match="does not fit"):
         scores(errors, sigma, mask[:, :1])
+    # Inside the set but uncovered in every training trajectory: extended the same way.
+    train[:, 0, 1, 0] = np.inf
+    extended = sigma_table(train, mask)
+    assert extended[0, 1, 0] == max(inside[0, 0, 0], inside[0, 2, 0])
+    train[:, 1] = np.inf
+    with pytest.raises(CalibrationError, match="anywhere"):
+        sigma_table(train, mask)
     with pytest.raises(CalibrationError, match="horizon"):
         IndexSet(("a",), np.array([1.0]), np.array([0.5]), horizon=1.2)
 

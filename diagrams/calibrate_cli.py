@@ -1,0 +1,152 @@
+"""``pss-drake calibrate``: calibration trajectories, the conformal calibration set and its
+held-out coverage (see :mod:`pss_drake.diagrams.calibration`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from pss_drake.calibration_runs import CALIBRATION_SEED
+from pss_drake.conformal import DELTA, N_CAL, load_calibration, save_calibration
+
+from .calibration import (
+    calibration_from_runs,
+    generate,
+    held_out_coverage,
+    load_trajectory,
+    trajectory_path,
+)
+
+N_TRAIN = 90
+"""Training trajectories (sigma) by default: 30 per scenario."""
+N_TEST = 300
+"""Held-out trajectories for ``--coverage`` by default."""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--dir", type=Path, default=Path("out/calibration"), help="trajectory folder (resumable)"
+    )
+    parser.add_argument("--n-train", type=int, default=N_TRAIN)
+    parser.add_argument("--n-cal", type=int, default=N_CAL)
+    parser.add_argument("--seed", type=int, default=CALIBRATION_SEED, help="first case seed")
+    parser.add_argument("--delta", type=float, default=DELTA)
+    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument(
+        "--out", type=Path, default=None, help="calibration file (default: DIR/calibration.json)"
+    )
+    parser.add_argument(
+        "--coverage",
+        action="store_true",
+        help="also run held-out trajectories and report empirical joint coverage",
+    )
+    parser.add_argument("--n-test", type=int, default=N_TEST)
+    parser.add_argument(
+        "--calibration",
+        type=Path,
+        default=None,
+        help="check this calibration file's coverage instead of calibrating",
+    )
+    parser.add_argument("--json", action="store_true", help="print the figures as JSON")
+
+
+def _latency_figures(directory: Path, indices) -> dict:
+    by_scenario: dict[str, list[float]] = {}
+    invalid = answers = failed = 0
+    for i in indices:
+        _, meta = load_trajectory(trajectory_path(directory, i))
+        if meta.get("error"):
+            failed += 1
+            continue
+        by_scenario.setdefault(meta["scenario"], []).extend(meta["latencies"])
+        invalid += meta["invalid"]
+        answers += len(meta["latencies"])
+    out = {
+        s: {
+            "median_ms": 1e3 * float(np.median(v)),
+            "p95_ms": 1e3 * float(np.percentile(v, 95)),
+            "n": len(v),
+        }
+        for s, v in by_scenario.items()
+    }
+    return {"latency": out, "invalid_answers": invalid, "answers": answers, "failed": failed}
+
+
+def _coverage_dict(c) -> dict:
+    return {
+        "n": c.n,
+        "covered": c.covered,
+        "rate": c.rate,
+        "interval": [c.lower, c.upper],
+        "confidence": c.confidence,
+    }
+
+
+def main(args: argparse.Namespace) -> int:
+    n_fit = args.n_train + args.n_cal
+    test = range(n_fit, n_fit + args.n_test)
+    indices = list(range(0 if args.calibration is None else n_fit, n_fit))
+    if args.coverage:
+        indices += list(test)
+    generate(args.dir, indices, seed0=args.seed, workers=args.workers)
+    if args.calibration is not None:
+        calibration = load_calibration(args.calibration)
+        out = args.calibration
+    else:
+        calibration = calibration_from_runs(
+            args.dir, n_train=args.n_train, n_cal=args.n_cal, seed0=args.seed, delta=args.delta
+        )
+        out = save_calibration(args.out or args.dir / "calibration.json", calibration)
+    figures = {
+        "calibration": str(out),
+        "q_hat": calibration.q_hat,
+        "n_cal": calibration.n_cal,
+        "n_train": dict(calibration.n_train),
+        "delta": calibration.delta,
+        "scores_per_part": {
+            k: {
+                "n": int(np.size(v)),
+                "median": float(np.median(v)) if np.size(v) else None,
+                "infinite": int(np.count_nonzero(np.isinf(v))),
+            }
+            for k, v in calibration.scores.items()
+        },
+        **_latency_figures(args.dir, range(n_fit) if args.calibration is None else indices),
+    }
+    if args.coverage:
+        report = held_out_coverage(args.dir, calibration, test)
+        figures["coverage"] = {
+            "overall": _coverage_dict(report.overall),
+            **{k: _coverage_dict(v) for k, v in report.per_scenario.items()},
+        }
+    if args.json:
+        print(json.dumps(figures, indent=2))
+        return 0
+    q = calibration.q_hat
+    print(f"calibration: {out}")
+    print(
+        f"q_hat = {q:.3f} (delta {calibration.delta}, N_cal {calibration.n_cal}, "
+        f"N_train {sum(calibration.n_train.values())})"
+        if math.isfinite(q)
+        else "q_hat = inf: too few calibration trajectories or too many uncovered"
+    )
+    for k, v in figures["scores_per_part"].items():
+        print(f"  {k:9s} {v['n']:4d} scores, median {v['median']}, infinite {v['infinite']}")
+    for k, v in figures["latency"].items():
+        print(
+            f"  predictor latency {k:9s} median {v['median_ms']:.1f} ms, "
+            f"p95 {v['p95_ms']:.1f} ms over {v['n']} answers"
+        )
+    print(f"  invalid answers {figures['invalid_answers']} of {figures['answers']}")
+    if args.coverage:
+        for k, c in figures["coverage"].items():
+            lo, hi = c["interval"]
+            print(
+                f"coverage {k:9s} {c['covered']}/{c['n']} = {c['rate']:.3f} "
+                f"(95 % Clopper-Pearson [{lo:.3f}, {hi:.3f}])"
+            )
+    return 0

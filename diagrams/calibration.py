@@ -1,0 +1,286 @@
+"""Conformal calibration runs: calibration trajectories as episodes, and the calibration set.
+
+A calibration trajectory (see :mod:`pss_drake.calibration_runs`) is an episode of the
+``pss_no_conformal`` chain (camera, tracker, world-model predictor, no margin: the same
+predictions the calibrated method makes) on a case drawn with a fresh seed, run over the
+whole horizon (it does not stop at the goal), with the backend's answers recorded and the
+plant state logged every 0.1 s.
+
+Trajectory ``i`` is a fixed function of ``i`` and the first seed: block ``b = i // 30`` uses
+seed ``seed + b``; inside the block the ten cases of each scenario interleave
+(``ceiling_k, stack_k, dominoes_k``), each with a seeded pose variation, so every prefix of
+the stream is a draw from the benchmark's case distribution (a third per scenario, 20 %
+benign). The first ``n_train`` trajectories give sigma, the next ``n_cal`` the scores and
+q_hat, the rest are held out for coverage: the split is by whole trajectory.
+
+Each trajectory is saved as ``DIR/trajectories/NNNNN.npz`` (errors and a JSON metadata
+string); a rerun reuses them. A trajectory whose episode raised is saved with its traceback
+and scores +inf (it is never silently dropped).
+"""
+
+from __future__ import annotations
+
+import json
+import traceback
+from collections.abc import Iterable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from functools import lru_cache
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+from pydrake.systems.primitives import LogVectorOutput
+
+from pss_drake.calibration_runs import (
+    CALIBRATION_SEED,
+    TRUTH_PERIOD,
+    RecordingPredictor,
+    object_truth,
+    scenario_index_set,
+    trajectory_errors,
+)
+from pss_drake.conformal import DELTA, CalibrationSet, calibrate_set, coverage_of_scores, scores
+from pss_drake.predictors.world_model import WorldModelPredictor
+from pss_drake.scenarios import registry
+from pss_drake.scenarios.base import N_POSES, CaseSpec
+from pss_drake.scenarios.registry import SCENARIOS
+
+from .episode import build_episode, run_episode
+from .pss import pss_perception
+
+BLOCK = 30
+"""Trajectories per seed: ten cases of each of the three scenarios."""
+CASES_PER_SCENARIO = 10
+
+
+@dataclass(frozen=True)
+class TrajectorySpec:
+    """Trajectory ``index`` of the stream that starts at ``seed0``."""
+
+    index: int
+    seed0: int = CALIBRATION_SEED
+
+    @property
+    def seed(self) -> int:
+        return self.seed0 + self.index // BLOCK
+
+    @property
+    def scenario(self) -> str:
+        return SCENARIOS[self.index % len(SCENARIOS)]
+
+    @property
+    def case_number(self) -> int:
+        return (self.index % BLOCK) // len(SCENARIOS)
+
+    @property
+    def pose_index(self) -> int:
+        rng = np.random.default_rng([self.seed, self.case_number, self.index % len(SCENARIOS)])
+        return int(rng.integers(N_POSES))
+
+
+@lru_cache(maxsize=4)
+def _cases(scenario: str, seed: int) -> tuple[CaseSpec, ...]:
+    return tuple(registry.scenario(scenario).generate_cases(seed))
+
+
+def trajectory_case(spec: TrajectorySpec) -> CaseSpec:
+    cases = _cases(spec.scenario, spec.seed)
+    if len(cases) != CASES_PER_SCENARIO:
+        raise RuntimeError(f"{spec.scenario} seed {spec.seed} gave {len(cases)} cases")
+    return cases[spec.case_number]
+
+
+def run_trajectory(spec: TrajectorySpec) -> tuple[np.ndarray, dict]:
+    """Run one calibration trajectory: its error entries and metadata."""
+    case = trajectory_case(spec)
+    recorder: dict = {}
+
+    def make_predictor(ctx):
+        recorder["predictor"] = RecordingPredictor(WorldModelPredictor())
+        return recorder["predictor"]
+
+    chain = pss_perception(make_predictor)
+
+    def perception(ctx):
+        occupancy = chain(ctx)
+        recorder["log"] = LogVectorOutput(
+            ctx.plant.GetOutputPort("state"), ctx.builder, publish_period=TRUTH_PERIOD
+        )
+        recorder["ctx"] = ctx
+        return occupancy
+
+    episode = build_episode(
+        case, "pss_no_conformal", pose_index=spec.pose_index, perception=perception
+    )
+    # Simulate a little past the horizon so the state at the horizon is logged too.
+    logged = {}
+
+    def read_log(root) -> None:
+        sink = recorder["log"].FindLog(root)  # FindLog takes the root context
+        logged["times"] = np.array(sink.sample_times())
+        logged["states"] = np.array(sink.data()).T
+
+    row = run_episode(
+        episode,
+        horizon=case.horizon + 0.5 * TRUTH_PERIOD,
+        stop_at_goal=False,
+        on_finish=read_log,
+    )
+    ctx, times, states = recorder["ctx"], logged["times"], logged["states"]
+    if times.size == 0 or times[-1] < case.horizon - 1e-6:
+        raise RuntimeError(f"the episode ended at {times[-1] if times.size else 0} s")
+    objects = ctx.scene.objects
+    truth = object_truth(ctx.model, objects, times, states)
+    index_set = scenario_index_set(case.scenario)
+    predictor: RecordingPredictor = recorder["predictor"]
+    errors = trajectory_errors(predictor.records, truth, objects, index_set)
+    meta = {
+        "index": spec.index,
+        "seed": spec.seed,
+        "scenario": case.scenario,
+        "case_id": case.case_id,
+        "hazardous": case.hazardous,
+        "pose_index": spec.pose_index,
+        "episode": {k: row[k] for k in ("safe", "goal_reached", "wall_time", "sim_time")},
+        "latencies": [r.latency for r in predictor.records],
+        "invalid": sum(not r.prediction.valid for r in predictor.records),
+        "error": None,
+    }
+    return errors, meta
+
+
+def trajectory_path(directory: Path, index: int) -> Path:
+    return Path(directory) / "trajectories" / f"{index:05d}.npz"
+
+
+def save_trajectory(directory: Path, errors: np.ndarray | None, meta: dict) -> Path:
+    path = trajectory_path(directory, meta["index"])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".tmp.npz")
+    array = np.zeros(0) if errors is None else errors.astype(np.float32)
+    np.savez_compressed(tmp, errors=array, meta=json.dumps(meta))
+    tmp.replace(path)
+    return path
+
+
+def load_trajectory(path: Path) -> tuple[np.ndarray | None, dict]:
+    with np.load(path) as f:
+        meta = json.loads(str(f["meta"]))
+        errors = None if meta.get("error") else np.asarray(f["errors"], dtype=float)
+    return errors, meta
+
+
+def _run_and_save(directory: str, indices: list[int], seed0: int) -> list[dict]:
+    metas = []
+    for index in indices:
+        spec = TrajectorySpec(index, seed0)
+        try:
+            errors, meta = run_trajectory(spec)
+        except Exception as error:  # noqa: BLE001 - a failed trajectory is recorded, not dropped
+            errors = None
+            meta = {
+                "index": index,
+                "seed": spec.seed,
+                "scenario": spec.scenario,
+                "error": "".join(traceback.format_exception(error))[-4000:],
+            }
+        save_trajectory(Path(directory), errors, meta)
+        metas.append(meta)
+    return metas
+
+
+def generate(
+    directory: Path, indices: Iterable[int], *, seed0: int = CALIBRATION_SEED, workers: int = 2
+) -> list[dict]:
+    """Run the trajectories of ``indices`` that ``directory`` does not hold yet."""
+    from tqdm import tqdm
+
+    pending = [i for i in indices if not trajectory_path(directory, i).exists()]
+    # The trajectories of one (seed, scenario) run in one task: their cases are made once.
+    groups: dict[tuple[int, int], list[int]] = {}
+    for i in sorted(pending):
+        groups.setdefault((i // BLOCK, i % len(SCENARIOS)), []).append(i)
+    metas: list[dict] = []
+    progress = tqdm(total=len(pending), desc="calibration trajectories")
+    if workers <= 1:
+        for group in groups.values():
+            metas.extend(_run_and_save(str(directory), group, seed0))
+            progress.update(len(group))
+        progress.close()
+        return metas
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        futures = {pool.submit(_run_and_save, str(directory), g, seed0): g for g in groups.values()}
+        for future in as_completed(futures):
+            metas.extend(future.result())
+            progress.update(len(futures[future]))
+    progress.close()
+    return metas
+
+
+def _gather(directory: Path, indices: Iterable[int]):
+    """Errors per scenario of the trajectories ``indices`` (a failed one: all +inf)."""
+    out: dict[str, list[np.ndarray]] = {s: [] for s in SCENARIOS}
+    metas = []
+    for i in indices:
+        errors, meta = load_trajectory(trajectory_path(directory, i))
+        index_set = scenario_index_set(meta["scenario"])
+        if errors is None:
+            errors = np.full(index_set.shape, np.inf)
+        out[meta["scenario"]].append(errors)
+        metas.append(meta)
+    arrays = {
+        s: np.stack(v) if v else np.zeros((0, *scenario_index_set(s).shape)) for s, v in out.items()
+    }
+    return arrays, metas
+
+
+def calibration_from_runs(
+    directory: Path,
+    *,
+    n_train: int,
+    n_cal: int,
+    seed0: int = CALIBRATION_SEED,
+    delta: float = DELTA,
+) -> CalibrationSet:
+    """The calibration set of trajectories ``0 … n_train - 1`` (sigma) and ``n_train …
+    n_train + n_cal - 1`` (scores, q_hat) saved in ``directory``."""
+    train, train_meta = _gather(directory, range(n_train))
+    cal, cal_meta = _gather(directory, range(n_train, n_train + n_cal))
+    index_sets = {s: scenario_index_set(s) for s in SCENARIOS}
+    failed = sum(m.get("error") is not None for m in (*train_meta, *cal_meta))
+    settings = {
+        "predictor": "world_model",
+        "data_policy": "pss_no_conformal",
+        "first_seed": seed0,
+        "n_train": n_train,
+        "n_cal": n_cal,
+        "failed_trajectories": failed,
+        "split": "by whole trajectory: the first n_train of the stream train sigma, the next "
+        "n_cal give the scores",
+        "command": f"pss-drake calibrate --n-train {n_train} --n-cal {n_cal} --seed {seed0}",
+    }
+    return calibrate_set(train, cal, index_sets, delta=delta, settings=settings)
+
+
+@dataclass(frozen=True)
+class CoverageReport:
+    overall: object
+    per_scenario: dict
+
+
+def held_out_coverage(
+    directory: Path, calibration: CalibrationSet, indices: Iterable[int], confidence=0.95
+) -> CoverageReport:
+    """Empirical joint coverage of held-out trajectories ``indices`` (score ≤ q_hat)."""
+    test, _ = _gather(directory, indices)
+    per, all_scores = {}, []
+    for s, errors in test.items():
+        if errors.shape[0] == 0:
+            continue
+        part = calibration.part(s)
+        r = scores(errors, part.sigma, part.index_set.mask)
+        per[s] = coverage_of_scores(r, calibration.q_hat, confidence)
+        all_scores.append(r)
+    overall = coverage_of_scores(np.concatenate(all_scores), calibration.q_hat, confidence)
+    return CoverageReport(overall, per)

@@ -1,0 +1,209 @@
+"""Calibration trajectories: what the predictor answered along an episode, where the objects
+truly went, and the conformal error entries that makes (:mod:`pss_drake.conformal`).
+
+A *calibration trajectory* is one closed-loop episode of a case drawn with a fresh seed
+(:data:`CALIBRATION_SEED` onwards; never the benchmark's
+:data:`~pss_drake.scenarios.registry.CASE_SEED` nor the world model's prior seeds), run over
+the whole horizon. While it runs, a :class:`RecordingPredictor` keeps every answer of the
+backend with the tracks it was made from, and the simulator's object states are sampled
+every :data:`TRUTH_PERIOD`. Afterwards :func:`trajectory_errors` evaluates every answer
+exactly as :func:`~pss_drake.conformal.predicted_occupancy` does (same forecast, same disk
+nodes) against the true planar centre and height at every (object, ``t_k``, ``s``) of the
+scenario's index set (:func:`scenario_index_set`).
+
+The episode runner (camera, tracker, predictor, filter, Drake) is
+:mod:`pss_drake.diagrams.calibration`; this module has no Drake in it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from pss_drake.conformal import (
+    TIME_TOLERANCE,
+    IndexSet,
+    index_set_config,
+    position_errors,
+)
+from pss_drake.events import EventPrediction, Tracks
+from pss_drake.motion import ForecastError, MotionConfig, disk_nodes, forecast
+from pss_drake.mujoco_world import INTEGRATION, geom_aabbs, subtree_geoms
+from pss_drake.predictors.base import PredictionRequest, Predictor
+from pss_drake.scenarios.base import SceneObject
+
+CALIBRATION_SEED = 100
+"""First seed of the calibration cases (the benchmark uses
+:data:`~pss_drake.scenarios.registry.CASE_SEED`, the world model's prior seeds 1-3)."""
+TRUTH_PERIOD = 0.1
+"""The true object states are sampled this often, s (the index set's times are on it)."""
+CALIBRATED_OBJECTS = {
+    "ceiling": ("panel",),
+    "stack": ("block0", "block1", "block2", "block3", "target", "ball"),
+    "dominoes": ("slab0", "slab1", "slab2", "slab3", "ball"),
+}
+"""Every object id a scenario's case generator can produce (a case holds a subset: 2-4
+blocks or slabs); an object a case lacks has nothing to cover, error 0."""
+
+
+def scenario_index_set(scenario: str) -> IndexSet:
+    """The index set of a benchmark scenario: its objects and grids
+    (:func:`~pss_drake.conformal.index_set_config`)."""
+    if scenario not in CALIBRATED_OBJECTS:
+        raise ValueError(
+            f"no calibrated objects for scenario {scenario!r}; choose from "
+            f"{tuple(CALIBRATED_OBJECTS)}"
+        )
+    return IndexSet.from_config(index_set_config(scenario), CALIBRATED_OBJECTS[scenario])
+
+
+@dataclass(frozen=True, eq=False)
+class PredictionRecord:
+    """One answer of the backend: observation time, the answer, the tracks it saw, and how
+    long ``predict`` took (wall s)."""
+
+    t_k: float
+    prediction: EventPrediction
+    tracks: Tracks
+    latency: float
+
+
+class RecordingPredictor:
+    """A :class:`~pss_drake.predictors.base.Predictor` that passes requests to ``inner`` and
+    keeps every answer as a :class:`PredictionRecord` (``records``), timing each call."""
+
+    def __init__(self, inner: Predictor) -> None:
+        self.inner = inner
+        self.name = inner.name
+        self.records: list[PredictionRecord] = []
+
+    def predict(self, request: PredictionRequest) -> EventPrediction:
+        start = time.perf_counter()
+        answer = self.inner.predict(request)
+        latency = time.perf_counter() - start
+        self.records.append(PredictionRecord(request.t_k, answer, request.tracks, latency))
+        return answer
+
+
+@dataclass(frozen=True, eq=False)
+class ObjectTruth:
+    """True object states over an episode: ``times`` (n,), per object (inventory order)
+    planar body centre ``xy`` (n, n_obj, 2) and lowest point ``lowest`` (n, n_obj) [m]."""
+
+    object_ids: tuple[str, ...]
+    times: np.ndarray
+    xy: np.ndarray
+    lowest: np.ndarray
+
+    def index(self, t: np.ndarray) -> np.ndarray:
+        """Sample index of each time in ``t`` (-1 where no sample lies within 1 µs)."""
+        t = np.asarray(t, dtype=float)
+        i = np.clip(np.searchsorted(self.times, t), 0, self.times.size - 1)
+        j = np.clip(i - 1, 0, self.times.size - 1)
+        best = np.where(np.abs(self.times[j] - t) < np.abs(self.times[i] - t), j, i)
+        return np.where(np.abs(self.times[best] - t) <= TIME_TOLERANCE, best, -1)
+
+
+def object_truth(
+    model: mujoco.MjModel,
+    objects: Sequence[SceneObject],
+    times: np.ndarray,
+    states: np.ndarray,
+) -> ObjectTruth:
+    """:class:`ObjectTruth` from sampled MuJoCo integration states (n, state size) of
+    ``model`` at ``times`` (n,): each object's body position and the lowest point of its
+    colliding geoms (world AABBs)."""
+    times = np.asarray(times, dtype=float)
+    states = np.asarray(states, dtype=float)
+    size = mujoco.mj_stateSize(model, INTEGRATION)
+    if states.shape != (times.size, size):
+        raise ValueError(f"states must be ({times.size}, {size}), got {states.shape}")
+    data = mujoco.MjData(model)
+    bodies = [model.body(o.body).id for o in objects]
+    geoms = [subtree_geoms(model, b, colliding=True) for b in bodies]
+    xy = np.zeros((times.size, len(objects), 2))
+    lowest = np.zeros((times.size, len(objects)))
+    for k, state in enumerate(states):
+        mujoco.mj_setState(model, data, state, INTEGRATION)
+        mujoco.mj_kinematics(model, data)
+        for j, (body, g) in enumerate(zip(bodies, geoms, strict=True)):
+            xy[k, j] = data.xpos[body, :2]
+            lowest[k, j] = geom_aabbs(model, data, g)[:, 2].min()
+    return ObjectTruth(tuple(o.object_id for o in objects), times, xy, lowest)
+
+
+@dataclass(frozen=True, eq=False)
+class TrajectoryErrors:
+    """One calibration trajectory's error entries on its scenario's index set.
+
+    ``errors`` (n_obj, n_obs, n_fut) [m] (inf: missing or uncovered; NaN: past the
+    horizon); ``meta``: where it came from (case, pose, seed) and how it went.
+    """
+
+    scenario: str
+    errors: np.ndarray
+    meta: dict = field(default_factory=dict)
+
+
+def trajectory_errors(
+    records: Sequence[PredictionRecord],
+    truth: ObjectTruth,
+    inventory: Sequence[SceneObject],
+    index_set: IndexSet,
+    config: MotionConfig | None = None,
+) -> np.ndarray:
+    """Error entries ``(n_obj, n_obs, n_fut)`` of one trajectory (see
+    :func:`~pss_drake.conformal.position_errors`).
+
+    For each observation time of the index set the answer made at it is forecast on
+    ``[0, *future_times]`` (the occupancy's nodes) and compared with the truth at
+    ``t_k + s``: the planar distance of the mean from the true centre where the object is
+    truly low (lowest point at or below ``config.low_height``), 0 where it is not, +inf where
+    it is low but the answer has no disk there or no answer was made at ``t_k``. An invalid
+    answer (or one the motion model cannot forecast) is the whole plane, which covers
+    everything: 0. An index-set object the case lacks has nothing to cover (0). Entries past
+    the horizon (or past the truth) are NaN.
+    """
+    config = config if config is not None else MotionConfig()
+    n_obj, n_obs, n_fut = index_set.shape
+    errors = np.zeros(index_set.shape)
+    ids = tuple(o.object_id for o in inventory)
+    unknown = set(ids) - set(index_set.object_ids)
+    if unknown:
+        raise ValueError(f"objects {sorted(unknown)} are not in the index set")
+    rows = [index_set.object_ids.index(i) for i in ids]
+    truth_col = [truth.object_ids.index(i) for i in ids]
+    s_nodes = np.concatenate([[0.0], index_set.future_times])
+    by_time = {round(r.t_k, 6): r for r in records}
+    for o, t_k in enumerate(index_set.observation_times):
+        at = truth.index(t_k + index_set.future_times)
+        present = at >= 0
+        if index_set.horizon is not None:
+            present &= index_set.mask[o]
+        true_xy = truth.xy[np.maximum(at, 0)][:, truth_col]  # (n_fut, n, 2)
+        true_low = truth.lowest[np.maximum(at, 0)][:, truth_col] <= config.low_height
+        predicted = np.full((len(ids), n_fut, 2), np.nan)
+        has_disk = np.zeros((len(ids), n_fut), dtype=bool)
+        record = by_time.get(round(float(t_k), 6))
+        whole_plane = False
+        if record is not None:
+            fs = None
+            if record.prediction.valid:
+                try:
+                    fs = forecast(record.prediction, record.tracks, inventory, config, s_nodes)
+                except ForecastError:
+                    fs = None
+            whole_plane = fs is None
+            for j, f in enumerate(fs or ()):
+                predicted[j] = f.mean_xy[1:]
+                has_disk[j] = disk_nodes(f.low)[1:]
+        e = position_errors(
+            predicted, has_disk, np.swapaxes(true_xy, 0, 1), np.swapaxes(true_low, 0, 1)
+        )
+        errors[rows, o] = 0.0 if whole_plane else e
+        errors[:, o][:, ~present] = np.nan
+    return errors

@@ -1,0 +1,218 @@
+"""Calibration trajectories: recording, truth, error entries, the trajectory stream, and the
+``pss-drake calibrate`` pipeline end to end on a few real episodes."""
+
+import argparse
+import json
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from pss_drake.calibration_runs import (
+    CALIBRATED_OBJECTS,
+    CALIBRATION_SEED,
+    PredictionRecord,
+    RecordingPredictor,
+    object_truth,
+    scenario_index_set,
+    trajectory_errors,
+)
+from pss_drake.conformal import IndexSet, load_calibration
+from pss_drake.events import EventPrediction, ObjectEvent, ObjectTrack, Tracks
+from pss_drake.mujoco_world import INTEGRATION
+from pss_drake.predictors.world_model import PRIOR_SEEDS
+from pss_drake.scenarios import registry
+from pss_drake.scenarios.base import SceneObject
+
+BALL = SceneObject("ball", "ball", 0.15, shape="sphere", size=(0.15,))
+BOX = SceneObject("box", "box", 0.3, shape="box", size=(0.4, 0.4, 0.4))
+KNOTS = np.array([0.5, 1.0, 1.5])
+
+
+def _track(object_id, centre, t_k):
+    return ObjectTrack(
+        object_id,
+        np.array([t_k]),
+        np.asarray(centre, dtype=float).reshape(1, 3),
+        np.full(3, 0.3),
+        np.zeros(3),
+        True,
+        t_k,
+    )
+
+
+def _rows(dx):
+    """Displacements at 0.5 ... 2.5 s: dx per 0.5 s along x."""
+    dt = np.array([0.5, 1.0, 1.5, 2.0, 2.5])
+    return np.column_stack([dt, dx * dt / 0.5, np.zeros(5), np.zeros(5)])
+
+
+def _record(t_k, events, centres):
+    tracks = Tracks(t_k, tuple(_track(k, c, t_k) for k, c in centres.items()))
+    return PredictionRecord(t_k, EventPrediction(t_k, tuple(events)), tracks, 0.0)
+
+
+def _truth(xy, lowest, ids=("ball", "box"), times=None):
+    from pss_drake.calibration_runs import ObjectTruth
+
+    times = np.round(np.arange(0.0, 4.05, 0.1), 6) if times is None else times
+    xy = np.broadcast_to(np.asarray(xy, dtype=float), (times.size, len(ids), 2)).copy()
+    lowest = np.broadcast_to(np.asarray(lowest, dtype=float), (times.size, len(ids))).copy()
+    return ObjectTruth(tuple(ids), times, xy, lowest)
+
+
+def test_every_benchmark_object_is_in_its_scenario_index_set():
+    for case in registry.load_cases():
+        scene = registry.scenario(case.scenario).build_scene(case)
+        ids = {o.object_id for o in scene.objects}
+        assert ids <= set(CALIBRATED_OBJECTS[case.scenario]), case.case_id
+    ceiling = scenario_index_set("ceiling")
+    assert ceiling.object_ids == ("panel",) and ceiling.horizon == 20.0
+    with pytest.raises(ValueError, match="no calibrated objects"):
+        scenario_index_set("kitchen")
+
+
+def test_recording_predictor_passes_answers_through_and_times_them():
+    class Fixed:
+        name = "fixed"
+
+        def predict(self, request):
+            return EventPrediction.invalid(request.t_k, "nothing", "fixed")
+
+    from pss_drake.predictors.base import PredictionRequest
+
+    recorder = RecordingPredictor(Fixed())
+    request = PredictionRequest(2.0, "stack", (), Tracks(2.0), (BALL,))
+    answer = recorder.predict(request)
+    assert recorder.name == "fixed" and answer.reason == "nothing"
+    [record] = recorder.records
+    assert record.t_k == 2.0 and record.prediction is answer and record.tracks is request.tracks
+    assert record.latency >= 0.0
+
+
+def test_object_truth_reads_body_centres_and_lowest_points():
+    xml = """<mujoco><worldbody>
+      <body name="b" pos="1 2 0.5"><freejoint/><geom type="box" size="0.1 0.2 0.3"/></body>
+    </worldbody></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    states = []
+    for z in (0.5, 0.3):
+        data.qpos[:3] = [1.0, 2.0, z]
+        state = np.zeros(mujoco.mj_stateSize(model, INTEGRATION))
+        mujoco.mj_getState(model, data, state, INTEGRATION)
+        states.append(state)
+    obj = SceneObject("b", "b", 0.25, shape="box", size=(0.2, 0.4, 0.6))
+    truth = object_truth(model, [obj], np.array([0.0, 0.1]), np.array(states))
+    np.testing.assert_allclose(truth.xy[:, 0], [[1.0, 2.0], [1.0, 2.0]])
+    np.testing.assert_allclose(truth.lowest[:, 0], [0.2, 0.0], atol=1e-12)
+    assert truth.index(np.array([0.1, 0.05, 0.1 + 1e-9])).tolist() == [1, -1, 1]
+
+
+def test_error_entries_follow_the_occupancy():
+    index = IndexSet(("ball", "box", "absent"), np.array([1.0, 2.0, 3.0]), KNOTS, horizon=4.0)
+    inventory = [BALL, BOX]
+    centres = {"ball": (0.0, 0.0, 0.15), "box": (5.0, 0.0, 0.2)}
+    records = [
+        # t_k = 1: the ball moves 0.1 m per 0.5 s, the box stays.
+        _record(
+            1.0,
+            [
+                ObjectEvent("ball", "uncertain", "displacement", None, _rows(0.1)),
+                ObjectEvent("box", "uncertain", "displacement", None, _rows(0.0)),
+            ],
+            centres,
+        ),
+        # t_k = 2: invalid, the whole plane.
+        PredictionRecord(2.0, EventPrediction.invalid(2.0, "garbled"), Tracks(2.0), 0.0),
+        # t_k = 3: no answer at all.
+    ]
+    # The truth: the ball at rest at the origin, the box low at x = 5.3.
+    truth = _truth([[0.0, 0.0], [5.3, 0.0]], [0.0, 0.0])
+    e = trajectory_errors(records, truth, inventory, index)
+    assert e.shape == (3, 3, 3)
+    np.testing.assert_allclose(e[0, 0], [0.1, 0.2, 0.3])  # the prediction moved, truth did not
+    np.testing.assert_allclose(e[1, 0], [0.3, 0.3, 0.3])
+    np.testing.assert_array_equal(e[:2, 1], 0.0)  # the whole plane covers everything
+    np.testing.assert_array_equal(e[2, :2], 0.0)  # an object the case lacks
+    # No answer at t_k = 3 while the objects are low: uncoverable; past 4 s: outside the set.
+    assert np.isinf(e[:2, 2, :2]).all() and np.isnan(e[:, 2, 2]).all()
+    # Truly high objects need no cover.
+    high = trajectory_errors(
+        records, _truth([[9.0, 9.0], [9.0, 9.0]], [2.0, 2.0]), inventory, index
+    )
+    np.testing.assert_array_equal(high[:, :2], 0.0)
+
+
+def test_a_low_object_the_answer_keeps_up_is_uncoverable():
+    panel = SceneObject("panel", "panel", 0.62, shape="box", size=(1.16, 0.46, 0.076))
+    index = IndexSet(("panel",), np.array([1.0]), np.array([0.5, 1.0]), horizon=2.0)
+    secure = _record(
+        1.0, [ObjectEvent("panel", "secure", "supported", None)], {"panel": (1.0, 0.0, 2.0)}
+    )
+    # The panel falls: low from 1.5 s.
+    times = np.round(np.arange(0.0, 2.05, 0.1), 6)
+    lowest = np.where(times >= 1.5 - 1e-9, 0.0, 1.96)[:, None]
+    truth = _truth(np.array([[1.0, 0.0]]), lowest, ids=("panel",), times=times)
+    e = trajectory_errors([secure], truth, [panel], index)
+    assert e[0, 0, 0] == np.inf and e[0, 0, 1] == np.inf
+
+
+def test_trajectory_stream_is_fresh_interleaved_and_deterministic():
+    from pss_drake.diagrams.calibration import BLOCK, TrajectorySpec
+
+    specs = [TrajectorySpec(i) for i in range(2 * BLOCK)]
+    assert [s.scenario for s in specs[:6]] == ["ceiling", "stack", "dominoes"] * 2
+    assert {s.seed for s in specs} == {CALIBRATION_SEED, CALIBRATION_SEED + 1}
+    assert registry.CASE_SEED not in {s.seed for s in specs}
+    assert not set(PRIOR_SEEDS) & {s.seed for s in specs}
+    keys = {(s.seed, s.scenario, s.case_number) for s in specs}
+    assert len(keys) == len(specs), "every trajectory is its own case"
+    assert [s.pose_index for s in specs] == [TrajectorySpec(i).pose_index for i in range(60)]
+    assert all(0 <= s.pose_index < 5 for s in specs)
+
+
+@pytest.mark.slow
+def test_calibrate_command_end_to_end(tmp_path, capsys):
+    """Six real calibration episodes (two per scenario): three train sigma, three give the
+    scores; the file loads, and a broken trajectory scores +inf instead of vanishing."""
+    from pss_drake.diagrams import calibrate_cli
+    from pss_drake.diagrams.calibration import held_out_coverage, load_trajectory, trajectory_path
+
+    out = tmp_path / "cal.json"
+    args = argparse.Namespace(
+        dir=tmp_path / "runs",
+        n_train=3,
+        n_cal=3,
+        seed=CALIBRATION_SEED,
+        delta=0.05,
+        workers=1,
+        out=out,
+        coverage=False,
+        n_test=0,
+        calibration=None,
+        json=True,
+    )
+    assert calibrate_cli.main(args) == 0
+    figures = json.loads(capsys.readouterr().out)
+    cal = load_calibration(out)
+    assert cal.parts == ("ceiling", "stack", "dominoes")
+    assert cal.n_cal == 3 and all(n == 1 for n in cal.n_train.values())
+    assert cal.q_hat == math.inf  # three scores cannot give a 95 % quantile
+    assert figures["n_cal"] == 3 and set(figures["latency"]) == {"ceiling", "stack", "dominoes"}
+    assert figures["latency"]["stack"]["median_ms"] > 0
+    errors, meta = load_trajectory(trajectory_path(args.dir, 0))
+    assert meta["scenario"] == "ceiling" and errors.shape == scenario_index_set("ceiling").shape
+    assert meta["seed"] == CALIBRATION_SEED and meta["episode"]["sim_time"] >= 20.0
+    # An answer every second from 1 s to the horizon (the index set uses 1 ... 19 s).
+    assert len(meta["latencies"]) == 20
+    report = held_out_coverage(args.dir, cal, range(3, 6))
+    assert report.overall.n == 3 and report.overall.covered == 3  # q_hat = inf covers all
+    # A failed trajectory is kept and scores +inf.
+    from pss_drake.diagrams.calibration import calibration_from_runs, save_trajectory
+
+    save_trajectory(args.dir, None, {"index": 5, "scenario": "dominoes", "error": "boom"})
+    broken = calibration_from_runs(args.dir, n_train=3, n_cal=3)
+    assert np.isinf(broken.scores["dominoes"]).all()
+    assert broken.settings["failed_trajectories"] == 1
