@@ -28,8 +28,19 @@ linearly interpolated hypotheses enclosed
 *High objects.* An object whose lowest point (centre height − half height) is above
 :attr:`MotionConfig.low_height` (0.55 m, the height below which the authors' baselines admit
 an object) does not occupy the robot's plane. :attr:`ObjectForecast.low` marks, per node,
-whether any hypothesis is low there; :func:`disk_nodes` turns that into the nodes that carry a
-disk (see there for why neighbours are included).
+whether any hypothesis is low there, with :attr:`MotionConfig.low_margin` added for
+mechanism forecasts (the measured centre lags a frame or two and a tilted panel's corner
+leads its centre down); :func:`disk_nodes` turns that into the nodes that carry a disk (see
+there for why neighbours are included). A displacement forecast carries no reliable height
+(the mean of rollouts understates a fall that only some of them show), so its object is in
+the plane at every node (:attr:`MotionConfig.displacement_in_plane`).
+
+*Where the object is at t_k* (:func:`reference_centre`): its latest tracked centre, which may
+be older than ``t_k`` (the camera-tracker pipeline lags a frame or two; an object out of view
+keeps its last sample), carried on at the measured planar velocity for up to
+:attr:`MotionConfig.carry_on` s; a sphere rolling on the floor is carried on for as long as it
+has been out of view (:attr:`MotionConfig.roll_on`: it keeps rolling where nothing stops it).
+Every backend's answer is relative to this centre.
 """
 
 from __future__ import annotations
@@ -87,6 +98,17 @@ class MotionConfig:
     max_track_age: float | None = None
     """A forecast needs a track sample at most this old at ``t_k`` [s]; None: any age (a fixture
     overhead leaves the camera's view as the robot comes close, yet it is still there)."""
+    low_margin: float = 0.5
+    """Mechanism forecasts count an object as low from ``low_height`` plus this [m]: a
+    falling panel reaches the plane ~0.1 s sooner than its lagging measured centre says."""
+    displacement_in_plane: bool = True
+    """A displaced object occupies the plane at every node (see the module docstring)."""
+    carry_on: float = 0.5
+    """A stale centre is carried on at its planar velocity for up to this long [s]."""
+    roll_on: bool = True
+    """A sphere on the floor is carried on for its whole time out of view."""
+    floor_tolerance: float = 0.05
+    """A sphere whose centre is within this of its radius above the floor is on it [m]."""
 
     def __post_init__(self) -> None:
         if not (self.dt > 0.0 and self.horizon >= self.dt):
@@ -256,6 +278,33 @@ def centre_at(track: ObjectTrack, t_k: float, max_age: float | None = None) -> n
     return centre.copy() if np.all(np.isfinite(centre)) else None
 
 
+def reference_centre(
+    track: ObjectTrack,
+    t_k: float,
+    obj: SceneObject | None = None,
+    config: MotionConfig = MotionConfig(),
+) -> np.ndarray | None:
+    """Where the object is taken to be at ``t_k`` (3,): :func:`centre_at` carried on at the
+    track's planar velocity for ``min(age, carry_on)`` s, or the whole age for a sphere on the
+    floor with ``roll_on`` (see the module docstring). None as :func:`centre_at`."""
+    center = centre_at(track, t_k, config.max_track_age)
+    if center is None:
+        return None
+    times = np.asarray(track.times, dtype=float)
+    i = int(np.searchsorted(times, t_k + _SAME_TIME, side="right")) - 1
+    age = max(0.0, t_k - float(times[i]))
+    velocity = np.asarray(track.velocity, dtype=float)
+    if age == 0.0 or velocity.shape != (3,) or not np.all(np.isfinite(velocity)):
+        return center
+    carried = min(age, config.carry_on)
+    if config.roll_on and obj is not None and obj.shape == "sphere" and len(obj.size) >= 1:
+        radius = float(obj.size[0])
+        if abs(center[2] - config.floor_height - radius) <= config.floor_tolerance:
+            carried = age
+    center[:2] += velocity[:2] * carried
+    return center
+
+
 def forecast_object(
     event: ObjectEvent,
     center: np.ndarray,
@@ -288,7 +337,11 @@ def forecast_object(
             gravity=config.gravity,
         )
     mean, spread = enclose(trajectories)
-    low = np.any(trajectories[..., 2] - half <= config.low_height, axis=0)
+    if event.mechanism == DISPLACEMENT and config.displacement_in_plane:
+        low = np.ones(s.shape, dtype=bool)
+    else:
+        threshold = config.low_height + config.low_margin
+        low = np.any(trajectories[..., 2] - half <= threshold, axis=0)
     arrays = (t_k + s, mean, spread, trajectories, low, release)
     for a in arrays:
         a.setflags(write=False)
@@ -324,7 +377,7 @@ def forecast(
             track = tracks.get(obj.object_id)
         except KeyError as missing:
             raise ForecastError(f"no event or track for object {missing}") from None
-        center = centre_at(track, t_k, config.max_track_age)
+        center = reference_centre(track, t_k, obj, config)
         if center is None:
             times = np.asarray(track.times, dtype=float)
             span = f"[{times[0]}, {times[-1]}] s" if times.size else "no samples"

@@ -15,6 +15,7 @@ from pss_drake.motion import (
     forecast,
     half_height,
     mechanism_future_times,
+    reference_centre,
 )
 from pss_drake.occupancy import Occupancy, interpolate
 from pss_drake.scenarios.base import SceneObject
@@ -170,10 +171,15 @@ def test_hanging_panel_is_high_until_it_has_come_down():
     f = _panel_forecast(ObjectEvent("panel", "loose", "supported", (1.0, 1.0)))
     s = f.times - T_K
     lowest = f.trajectories[0, :, 2] - HALF
-    np.testing.assert_array_equal(f.low, lowest <= 0.55)
+    # Low from 0.55 m plus the mechanism margin (0.5 m): the measured centre lags.
+    np.testing.assert_array_equal(f.low, lowest <= 0.55 + 0.5)
     assert not f.low[s <= 1.0].any() and f.low[-1]
     first = int(np.argmax(f.low))
-    assert 1.0 < s[first] < 1.0 + np.sqrt(2 * (2.0 - 0.55) / GRAVITY) + 0.1 + 1e-9
+    assert 1.0 < s[first] < 1.0 + np.sqrt(2 * (2.0 - 1.05) / GRAVITY) + 0.1 + 1e-9
+    strict = _panel_forecast(
+        ObjectEvent("panel", "loose", "supported", (1.0, 1.0)), config=MotionConfig(low_margin=0)
+    )
+    np.testing.assert_array_equal(strict.low, lowest <= 0.55)
     disk = disk_nodes(f.low)
     assert disk[first - 1] and not disk[first - 2] and disk[first:].all()
 
@@ -229,9 +235,13 @@ def test_centre_is_the_sample_the_predictor_saw_at_t_k():
     )
     events = (ObjectEvent("panel", "secure", "supported", None),)
     tracks = Tracks(3.5, (track,))
-    for t_k, expected in ((3.0, 1.2), (3.0 - 1e-9, 1.2), (3.3, 1.2), (3.6, 1.4), (2.7, 1.0)):
+    # ... carried on at the measured 0.4 m/s for the sample's age (at most 0.5 s).
+    cases = ((3.0, 1.2), (3.0 - 1e-9, 1.2), (3.3, 1.32), (3.6, 1.44), (2.7, 1.08))
+    for t_k, expected in cases:
         f = forecast(EventPrediction(t_k, events), tracks, [PANEL])[0]
         np.testing.assert_allclose(f.trajectories[0, 0], [expected, 0.0, 2.0])
+    late = forecast(EventPrediction(5.0, events), tracks, [PANEL])[0]
+    np.testing.assert_allclose(late.trajectories[0, 0], [1.4 + 0.4 * 0.5, 0.0, 2.0])
     with pytest.raises(ForecastError, match="no measured centre"):
         forecast(EventPrediction(1.0, events), tracks, [PANEL])
     fresh = MotionConfig(max_track_age=0.2)
@@ -266,3 +276,28 @@ def test_ballistic_release_never_is_static():
         np.array([0.0, 1.0, 2.0]), np.array([1.0, 0.0, 0.0]), np.array([np.inf]), s, rest_height=0.1
     )
     np.testing.assert_array_equal(out, np.tile([0.0, 1.0, 2.0], (1, s.size, 1)))
+
+
+def test_a_ball_rolling_out_of_view_is_carried_on_and_a_box_is_not():
+    ball = SceneObject("ball", "ball", 0.15, shape="sphere", size=(0.15,))
+    box = SceneObject("box", "box", 0.3, shape="box", size=(0.4, 0.4, 0.4))
+
+    def track(object_id, z):
+        return ObjectTrack(
+            object_id,
+            np.array([1.0]),
+            np.array([[0.0, 0.0, z]]),
+            np.full(3, 0.3),
+            np.array([1.0, 0.5, 0.0]),
+            True,
+            1.0,
+        )
+
+    rolling = reference_centre(track("ball", 0.15), 4.0, ball)
+    np.testing.assert_allclose(rolling, [3.0, 1.5, 0.15])
+    flying = reference_centre(track("ball", 0.6), 4.0, ball)  # not on the floor: capped
+    np.testing.assert_allclose(flying, [0.5, 0.25, 0.6])
+    np.testing.assert_allclose(reference_centre(track("box", 0.2), 4.0, box), [0.5, 0.25, 0.2])
+    held = reference_centre(track("ball", 0.15), 4.0, ball, MotionConfig(roll_on=False))
+    np.testing.assert_allclose(held, [0.5, 0.25, 0.15])
+    assert reference_centre(track("ball", 0.15), 0.5, ball) is None  # nothing seen by then

@@ -43,8 +43,8 @@ for 2.5 s from the tracked velocities (a sphere on the floor rolls without slipp
 per-object speed and heading perturbations; the generator is seeded from ``t_k``, so the same
 request gets the same answer), and each object's answer is the mean displacement of its body
 at dt = 0.5 ... 2.5 s. An object whose latest sample is older than ``t_k`` (pipeline lag,
-or out of view) is first carried on at its measured planar velocity towards ``t_k``, for at
-most :attr:`RolloutConfig.dead_reckoning`.
+or out of view) starts where the forecast will put it at ``t_k``
+(:func:`~pss_drake.motion.reference_centre`: carried on at its measured planar velocity).
 
 Anything unusable (an object without a track, never seen, a NaN centroid or velocity, an
 unsupported shape, a simulation that diverges) gives an invalid prediction with a reason;
@@ -74,6 +74,7 @@ from pss_drake.events import (
     ObjectTrack,
     parse_prediction,
 )
+from pss_drake.motion import MotionConfig, reference_centre
 from pss_drake.predictors.base import PredictionRequest
 from pss_drake.scenarios.base import SceneObject
 
@@ -246,13 +247,9 @@ class RolloutConfig:
     """... if it moves vertically slower than this, m/s."""
     seed: int = 0x5EED
     """Mixed with ``t_k`` to seed the hypotheses."""
-    dead_reckoning: float = 0.5
-    """An object's latest sample may be older than ``t_k`` (the camera-tracker pipeline lags
-    a frame or two; an object that left the view keeps its last sample): its planar centre is
-    first carried on at its measured velocity for up to this long, s (0: never), towards
-    ``t_k``; older samples are held (a stale velocity carried on for seconds sends slabs
-    that stopped out of view metres away). The displacements stay relative to the latest
-    sample, the centre the forecast starts from."""
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    """How a stale track is carried on to ``t_k`` (:func:`~pss_drake.motion.reference_centre`):
+    the rollout starts there, and the answer is relative to it, as the forecast reads it."""
 
 
 @dataclass(frozen=True)
@@ -500,12 +497,14 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
         return []
     observed = [_observed(request, obj.object_id) for obj in inventory]
     velocities = np.array([np.asarray(track.velocity, dtype=float) for track, _ in observed])
-    seen = np.array([centre for _, centre in observed])
-    ages = np.array([request.t_k - _samples(track, request.t_k)[0][-1] for track, _ in observed])
-    centres = seen.copy()
-    carried = np.clip(ages, 0.0, cfg.dead_reckoning)
-    centres[:, :2] += velocities[:, :2] * carried[:, None]
-    centres, quats = _poses(inventory, centres, velocities, cfg)
+    # Where the forecast will start each object (the tracked centre carried on to t_k).
+    seen = np.array(
+        [
+            reference_centre(track, request.t_k, obj, cfg.motion)
+            for (track, _), obj in zip(observed, inventory, strict=True)
+        ]
+    )
+    centres, quats = _poses(inventory, seen.copy(), velocities, cfg)
     model = _build_model(inventory, cfg)
     data = mujoco.MjData(model)
     bodies = np.array([model.body(obj.object_id).id for obj in inventory])
@@ -553,8 +552,7 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
             "id": obj.object_id,
             "attachment_state": "uncertain",
             "displacements": np.column_stack([dt, mean[:, i]]).round(4).tolist(),
-            "motion": f"mean of {cfg.n_hypotheses} MuJoCo rollouts"
-            + (f", carried on {carried[i]:.2f} s" if carried[i] > 0 else ""),
+            "motion": f"mean of {cfg.n_hypotheses} MuJoCo rollouts",
         }
         for i, obj in enumerate(inventory)
     ]
