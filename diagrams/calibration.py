@@ -39,6 +39,7 @@ from pss_drake.calibration_runs import (
     object_truth,
     scenario_index_set,
     trajectory_errors,
+    workspace,
 )
 from pss_drake.conformal import DELTA, CalibrationSet, calibrate_set, coverage_of_scores, scores
 from pss_drake.predictors.world_model import WorldModelPredictor
@@ -134,7 +135,7 @@ def run_trajectory(spec: TrajectorySpec) -> tuple[np.ndarray, dict]:
     truth = object_truth(ctx.model, objects, times, states)
     index_set = scenario_index_set(case.scenario)
     predictor: RecordingPredictor = recorder["predictor"]
-    errors = trajectory_errors(predictor.records, truth, objects, index_set)
+    errors = trajectory_errors(predictor.records, truth, objects, index_set, region=workspace(case))
     meta = {
         "index": spec.index,
         "seed": spec.seed,

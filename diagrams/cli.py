@@ -10,6 +10,10 @@ import sys
 COMMANDS = {
     "assets": ("pss_drake.diagrams.assets_cli", "fetch and verify the Go1 model and policy"),
     "walk": ("pss_drake.diagrams.walk", "the Go1 walks a velocity profile; writes a replay"),
+    "demo": (
+        "pss_drake.diagrams.demo",
+        "the ceiling case with backup_cbf and pss: replays, speed trace, summary",
+    ),
     "cases": ("pss_drake.diagrams.cases_cli", "list, regenerate and probe the base cases"),
     "episode": ("pss_drake.diagrams.episode_cli", "run one episode and print its row"),
     "calibrate": (

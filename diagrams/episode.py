@@ -331,28 +331,33 @@ def run_episode(
     *,
     horizon: float | None = None,
     stop_at_goal: bool = True,
+    on_step: Callable[[Context], None] | None = None,
     on_finish: Callable[[Context], None] | None = None,
 ) -> dict:
-    """Simulate an episode and return its result row. ``on_finish`` is called with the
-    root context at the end (to read loggers or final states)."""
+    """Simulate an episode and return its result row. ``on_step`` is called with the root
+    context after every simulator step (to sample signals), ``on_finish`` at the end (to read
+    loggers or final states)."""
     case = episode.case
     horizon = case.horizon if horizon is None else horizon
     simulator = Simulator(episode.diagram)
     root = simulator.get_mutable_context()
     monitor_context = episode.monitor.GetMyContextFromRoot(root)
-    if stop_at_goal:
-        reached_at: list[float] = []
+    reached_at: list[float] = []
 
-        def stop_after_goal(context) -> EventStatus:
+    def monitor(context) -> EventStatus:
+        if on_step is not None:
+            on_step(context)
+        if stop_at_goal:
             state = episode.monitor.GetOutputPort("monitor_state").Eval(monitor_context)
             if state[GOAL_REACHED]:
                 if not reached_at:
                     reached_at.append(context.get_time())
                 elif context.get_time() >= reached_at[0] + GOAL_HOLD:
                     return EventStatus.ReachedTermination(episode.monitor, "goal reached")
-            return EventStatus.DidNothing()
+        return EventStatus.DidNothing()
 
-        simulator.set_monitor(stop_after_goal)
+    if stop_at_goal or on_step is not None:
+        simulator.set_monitor(monitor)
     start = time.perf_counter()
     simulator.Initialize()
     simulator.AdvanceTo(horizon)

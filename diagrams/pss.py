@@ -16,7 +16,7 @@ from pss_drake.conformal import Calibration, CalibrationSet, shipped_calibration
 from pss_drake.predictors.base import Predictor
 from pss_drake.predictors.oracle import OraclePredictor
 from pss_drake.predictors.world_model import WorldModelPredictor
-from pss_drake.scenarios.base import CaseSpec
+from pss_drake.scenarios.base import CaseSpec, placed_inventory
 from pss_drake.systems.conformal import ConformalOccupancy
 from pss_drake.systems.perception import ObjectTracker, PrivilegedTracks, RgbdCamera
 from pss_drake.systems.predictor import EventPredictor
@@ -37,7 +37,8 @@ def pss_perception(
     the oracle upper bound only)."""
 
     def add(ctx: PerceptionContext) -> ConformalOccupancy:
-        builder, objects = ctx.builder, ctx.scene.objects
+        builder = ctx.builder
+        objects = placed_inventory(ctx.model, ctx.scene.objects)
         camera = None
         if privileged_tracks:
             tracker = builder.AddNamedSystem(

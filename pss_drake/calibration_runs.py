@@ -9,7 +9,9 @@ backend with the tracks it was made from, and the simulator's object states are 
 every :data:`TRUTH_PERIOD`. Afterwards :func:`trajectory_errors` evaluates every answer
 exactly as :func:`~pss_drake.conformal.predicted_occupancy` does (same forecast, same disk
 nodes) against the true planar centre and height at every (object, ``t_k``, ``s``) of the
-scenario's index set (:func:`scenario_index_set`).
+scenario's index set (:func:`scenario_index_set`), within the robot's workspace
+(:func:`workspace`): an object that has rolled or fallen out of the robot's reach needs no
+cover.
 
 The episode runner (camera, tracker, predictor, filter, Drake) is
 :mod:`pss_drake.diagrams.calibration`; this module has no Drake in it.
@@ -41,6 +43,11 @@ CALIBRATION_SEED = 100
 :data:`~pss_drake.scenarios.registry.CASE_SEED`, the world model's prior seeds 1-3)."""
 TRUTH_PERIOD = 0.1
 """The true object states are sampled this often, s (the index set's times are on it)."""
+WORKSPACE_MARGIN = 1.0
+"""The workspace reaches this far behind the start and past the goal, m."""
+WORKSPACE_HALF_WIDTH = 1.0
+"""... and this far either side of the route line, m (the Go1 is ~0.3 m wide and keeps
+within ~0.1 m of the line)."""
 CALIBRATED_OBJECTS = {
     "ceiling": ("panel",),
     "stack": ("block0", "block1", "block2", "block3", "target", "ball"),
@@ -149,12 +156,25 @@ class TrajectoryErrors:
     meta: dict = field(default_factory=dict)
 
 
+def workspace(case) -> tuple[float, float, float]:
+    """The planar region the robot can reach in an episode of ``case``: ``(x_min, x_max,
+    y_max)``, from :data:`WORKSPACE_MARGIN` behind the start to as far past the goal, within
+    :data:`WORKSPACE_HALF_WIDTH` of the route line (the Backup CBF only brakes; the nominal
+    controller holds the line)."""
+    return (
+        float(case.start_x) - WORKSPACE_MARGIN,
+        float(case.goal[0]) + WORKSPACE_MARGIN,
+        WORKSPACE_HALF_WIDTH,
+    )
+
+
 def trajectory_errors(
     records: Sequence[PredictionRecord],
     truth: ObjectTruth,
     inventory: Sequence[SceneObject],
     index_set: IndexSet,
     config: MotionConfig | None = None,
+    region: tuple[float, float, float] | None = None,
 ) -> np.ndarray:
     """Error entries ``(n_obj, n_obs, n_fut)`` of one trajectory (see
     :func:`~pss_drake.conformal.position_errors`).
@@ -166,7 +186,9 @@ def trajectory_errors(
     it is low but the answer has no disk there or no answer was made at ``t_k``. An invalid
     answer (or one the motion model cannot forecast) is the whole plane, which covers
     everything: 0. An index-set object the case lacks has nothing to cover (0). Entries past
-    the horizon (or past the truth) are NaN.
+    the horizon (or past the truth) are NaN. With ``region`` (:func:`workspace`), an object
+    truly outside it (no part of its footprint within reach of the robot) needs no cover
+    either (0): the guarantee covers the robot's workspace.
     """
     config = config if config is not None else MotionConfig()
     n_obj, n_obs, n_fut = index_set.shape
@@ -186,6 +208,15 @@ def trajectory_errors(
             present &= index_set.mask[o]
         true_xy = truth.xy[np.maximum(at, 0)][:, truth_col]  # (n_fut, n, 2)
         true_low = truth.lowest[np.maximum(at, 0)][:, truth_col] <= config.low_height
+        if region is not None:
+            x_min, x_max, y_max = region
+            r = np.array([o.radius for o in inventory])[None]
+            reach = (
+                (true_xy[..., 0] + r >= x_min)
+                & (true_xy[..., 0] - r <= x_max)
+                & (np.abs(true_xy[..., 1]) - r <= y_max)
+            )
+            true_low = true_low & reach
         predicted = np.full((len(ids), n_fut, 2), np.nan)
         has_disk = np.zeros((len(ids), n_fut), dtype=bool)
         record = by_time.get(round(float(t_k), 6))

@@ -64,8 +64,11 @@ DELTA = 0.05
 """Miscoverage level δ (paper)."""
 N_CAL = 1000
 """Calibration trajectories N_cal (paper)."""
-SIGMA_FLOOR = 1e-3
-"""Smallest normaliser sigma [m] (1 mm, paper)."""
+SIGMA_FLOOR = 0.05
+"""Smallest normaliser sigma [m]. The paper floors at 1 mm; here many index entries have no
+training error at all (an object a case lacks, a whole-plane answer, an object that never
+moved), and a 1 mm normaliser turns a later 5 cm tracking error there into a score of 50
+that sets q_hat for every entry. 5 cm is about the tracker's centroid noise."""
 TIME_TOLERANCE = 1e-6
 """A time within this of a grid time is that grid time [s]."""
 PARKED_CENTER = (1.0e4, 1.0e4)

@@ -38,9 +38,9 @@ the plane at every node (:attr:`MotionConfig.displacement_in_plane`).
 *Where the object is at t_k* (:func:`reference_centre`): its latest tracked centre, which may
 be older than ``t_k`` (the camera-tracker pipeline lags a frame or two; an object out of view
 keeps its last sample), carried on at the measured planar velocity for up to
-:attr:`MotionConfig.carry_on` s; a sphere rolling on the floor is carried on for as long as it
-has been out of view (:attr:`MotionConfig.roll_on`: it keeps rolling where nothing stops it).
-Every backend's answer is relative to this centre.
+:attr:`MotionConfig.carry_on` s (optionally, a sphere rolling on the floor for as long as it
+has been out of view, :attr:`MotionConfig.roll_on`); an object not seen yet is where the
+inventory placed it. Every backend's answer is relative to this centre.
 """
 
 from __future__ import annotations
@@ -105,8 +105,9 @@ class MotionConfig:
     """A displaced object occupies the plane at every node (see the module docstring)."""
     carry_on: float = 0.5
     """A stale centre is carried on at its planar velocity for up to this long [s]."""
-    roll_on: bool = True
-    """A sphere on the floor is carried on for its whole time out of view."""
+    roll_on: bool = False
+    """A sphere on the floor is carried on for its whole time out of view (off by default: a
+    velocity fitted as a ball bounces off a stack is no guide for seconds)."""
     floor_tolerance: float = 0.05
     """A sphere whose centre is within this of its radius above the floor is on it [m]."""
 
@@ -286,9 +287,13 @@ def reference_centre(
 ) -> np.ndarray | None:
     """Where the object is taken to be at ``t_k`` (3,): :func:`centre_at` carried on at the
     track's planar velocity for ``min(age, carry_on)`` s, or the whole age for a sphere on the
-    floor with ``roll_on`` (see the module docstring). None as :func:`centre_at`."""
+    floor with ``roll_on`` (see the module docstring); an object never seen is where the
+    inventory placed it (:attr:`~pss_drake.scenarios.base.SceneObject.placed`). None as
+    :func:`centre_at` otherwise."""
     center = centre_at(track, t_k, config.max_track_age)
     if center is None:
+        if np.asarray(track.times).size == 0 and obj is not None and obj.placed is not None:
+            return np.array(obj.placed, dtype=float)  # not seen yet: where it was placed
         return None
     times = np.asarray(track.times, dtype=float)
     i = int(np.searchsorted(times, t_k + _SAME_TIME, side="right")) - 1

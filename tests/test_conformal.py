@@ -72,12 +72,12 @@ PREDICTION = EventPrediction(T_K, (PANEL_EVENT, BALL_EVENT))
 
 
 def _calibration(object_ids=("panel", "ball"), obs=(2.0, 3.0, 4.0), fut=(0.1, 0.5, 1.0, 2.5)):
-    """σ = 0.01 (1 + j) (1 + o) w_f, largest at the second future time (w = 1, 3, 2, 1.5, …);
+    """σ = 0.05 (1 + j) (1 + o) w_f, largest at the second future time (w = 1, 3, 2, 1.5, …);
     q_hat = 2 (δ = 0.5, scores 1, 2, 3)."""
     index = IndexSet(tuple(object_ids), np.array(obs), np.array(fut))
     j, o, f = np.meshgrid(*(np.arange(n) for n in index.shape), indexing="ij")
     w = np.array([1.0, 3.0, 2.0, 1.5, 1.2, 1.1])[: len(fut)]
-    sigma = 0.01 * (1 + j) * (1 + o) * w[f]
+    sigma = 0.05 * (1 + j) * (1 + o) * w[f]
     return Calibration(index, sigma, np.array([1.0, 2.0, 3.0]), 2.0, 0.5, n_train=10)
 
 

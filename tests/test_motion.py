@@ -293,11 +293,24 @@ def test_a_ball_rolling_out_of_view_is_carried_on_and_a_box_is_not():
             1.0,
         )
 
-    rolling = reference_centre(track("ball", 0.15), 4.0, ball)
-    np.testing.assert_allclose(rolling, [3.0, 1.5, 0.15])
-    flying = reference_centre(track("ball", 0.6), 4.0, ball)  # not on the floor: capped
+    rolling = MotionConfig(roll_on=True)
+    np.testing.assert_allclose(
+        reference_centre(track("ball", 0.15), 4.0, ball, rolling), [3.0, 1.5, 0.15]
+    )
+    flying = reference_centre(track("ball", 0.6), 4.0, ball, rolling)  # not on the floor
     np.testing.assert_allclose(flying, [0.5, 0.25, 0.6])
-    np.testing.assert_allclose(reference_centre(track("box", 0.2), 4.0, box), [0.5, 0.25, 0.2])
-    held = reference_centre(track("ball", 0.15), 4.0, ball, MotionConfig(roll_on=False))
+    box_centre = reference_centre(track("box", 0.2), 4.0, box, rolling)
+    np.testing.assert_allclose(box_centre, [0.5, 0.25, 0.2])
+    held = reference_centre(track("ball", 0.15), 4.0, ball)  # the default caps every object
     np.testing.assert_allclose(held, [0.5, 0.25, 0.15])
     assert reference_centre(track("ball", 0.15), 0.5, ball) is None  # nothing seen by then
+
+
+def test_an_object_not_seen_yet_is_where_the_inventory_placed_it():
+    placed = SceneObject("ball", "ball", 0.15, shape="sphere", size=(0.15,), placed=(2, 3, 0.15))
+    unseen = ObjectTrack(
+        "ball", np.zeros(0), np.zeros((0, 3)), np.full(3, np.nan), np.zeros(3), False, np.nan
+    )
+    np.testing.assert_allclose(reference_centre(unseen, 1.0, placed), [2.0, 3.0, 0.15])
+    bare = SceneObject("ball", "ball", 0.15, shape="sphere", size=(0.15,))
+    assert reference_centre(unseen, 1.0, bare) is None

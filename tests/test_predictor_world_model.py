@@ -307,3 +307,32 @@ def test_fallen_slab_lies_still(predictor):
     centres, quats = _poses([slab], centre[-1:], np.zeros((1, 3)), RolloutConfig())
     assert centres[0, 2] == pytest.approx(0.05)  # lying on its broad face, not stood up
     assert not np.allclose(quats[0], [1.0, 0.0, 0.0, 0.0])
+
+
+def test_an_object_not_seen_yet_is_taken_at_its_placed_centre(predictor):
+    from dataclasses import replace
+
+    box = SceneObject("box", "box", 0.3, shape="box", size=(0.4, 0.4, 0.4))
+    ball = SceneObject("ball", "ball", 0.15, shape="sphere", size=(0.15,))
+    seen = make_track("box", [0.9, 1.0], [[1.0, 0.5, 0.2]] * 2, (0.4, 0.4, 0.4), (0, 0, 0))
+    unseen = make_track("ball", [], [], (np.nan,) * 3, (0, 0, 0))
+    blind = predictor.predict(request(1.0, "stack", [seen, unseen], [box, ball]))
+    assert not blind.valid and "never seen" in blind.reason
+    placed = replace(ball, placed=(3.0, 2.0, 0.15))
+    answer = predictor.predict(request(1.0, "stack", [seen, unseen], [box, placed]))
+    assert answer.valid, answer.reason
+    np.testing.assert_allclose(answer.event("ball").displacements[:, 1:], 0.0, atol=0.02)
+
+
+def test_placed_inventory_reads_the_initial_body_positions():
+    from pss_drake.scenarios.base import placed_inventory
+
+    case = registry.case_by_id("stack_00")
+    scene = registry.scenario("stack").build_scene(case)
+    model = scene.spec.compile()
+    inventory = placed_inventory(model, scene.objects)
+    assert [o.object_id for o in inventory] == [o.object_id for o in scene.objects]
+    for obj in inventory:
+        assert obj.placed is not None and obj.placed[2] > 0.0
+    ball = next(o for o in inventory if o.object_id == "ball")
+    assert abs(ball.placed[2] - ball.size[0]) < 0.02, "the ball starts on the floor"

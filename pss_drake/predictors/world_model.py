@@ -273,12 +273,26 @@ def _samples(track: ObjectTrack, t_k: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _observed(request: PredictionRequest, object_id: str) -> tuple[ObjectTrack, np.ndarray]:
-    """The object's track and its centre at ``t_k``, or a failure saying why not."""
+    """The object's track and its centre at ``t_k``, or a failure saying why not. An object
+    not seen yet with a placed centre in the inventory is there, at rest."""
     try:
         track = request.tracks.get(object_id)
     except KeyError:
         raise PredictionFailure(f"no track for {object_id}") from None
     times, centroids = _samples(track, request.t_k)
+    obj = next((o for o in request.inventory if o.object_id == object_id), None)
+    if times.size == 0 and obj is not None and obj.placed is not None:
+        placed = np.array(obj.placed, dtype=float)
+        at_rest = ObjectTrack(
+            object_id,
+            np.array([request.t_k]),
+            placed[None],
+            _half_extents(obj) * 2.0,
+            np.zeros(3),
+            False,
+            track.last_seen,
+        )
+        return at_rest, placed
     if times.size == 0:
         raise PredictionFailure(f"{object_id} was never seen by t_k = {request.t_k}")
     centre = centroids[-1]
@@ -500,8 +514,8 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
     # Where the forecast will start each object (the tracked centre carried on to t_k).
     seen = np.array(
         [
-            reference_centre(track, request.t_k, obj, cfg.motion)
-            for (track, _), obj in zip(observed, inventory, strict=True)
+            reference_centre(request.tracks.get(obj.object_id), request.t_k, obj, cfg.motion)
+            for obj in inventory
         ]
     )
     centres, quats = _poses(inventory, seen.copy(), velocities, cfg)

@@ -17,7 +17,8 @@ the goal is ``(hazard_x + GOAL_OFFSET, 0)``.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import mujoco
@@ -89,6 +90,9 @@ class SceneObject:
     """``box``, ``sphere`` or ``cylinder`` (what a predictor may be told)."""
     size: tuple[float, ...] = ()
     """Full extents (box: x, y, z), or (radius,) for a sphere."""
+    placed: tuple[float, float, float] | None = None
+    """Where the object was placed when the scene began (the inventory's centre, m), or
+    None. A predictor may take an object it has not seen yet to be there, at rest."""
 
 
 @dataclass
@@ -123,3 +127,16 @@ class ScenarioScene:
             adr = model.jnt_dofadr[joints[0]]
             qvel[adr : adr + 6] = velocity
         return qvel
+
+
+def placed_inventory(
+    model: mujoco.MjModel, objects: Sequence[SceneObject]
+) -> tuple[SceneObject, ...]:
+    """The inventory with every object's ``placed`` centre: its body's position in the
+    model's initial configuration (``qpos0``)."""
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)
+    return tuple(
+        replace(o, placed=tuple(float(v) for v in data.xpos[model.body(o.body).id]))
+        for o in objects
+    )

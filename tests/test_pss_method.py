@@ -1,0 +1,108 @@
+"""The calibrated ``pss`` method: the shipped calibration, the margin in the episode's
+occupancy, and the demo's trace helpers."""
+
+import numpy as np
+import pytest
+from pydrake.systems.analysis import Simulator
+
+from pss_drake.calibration_runs import scenario_index_set
+from pss_drake.conformal import (
+    N_CAL,
+    CalibrationError,
+    CalibrationSet,
+    predicted_occupancy,
+    shipped_calibration,
+)
+from pss_drake.scenarios.registry import SCENARIOS, case_by_id
+
+
+def _calibration(sigma=0.05) -> CalibrationSet:
+    parts = {s: scenario_index_set(s) for s in SCENARIOS}
+    scores = np.linspace(0.0, 2.0, 100)
+    from pss_drake.conformal import q_hat
+
+    return CalibrationSet(
+        index_sets=parts,
+        sigma={s: np.full(ix.shape, sigma) for s, ix in parts.items()},
+        scores={"ceiling": scores, "stack": np.array([]), "dominoes": np.array([])},
+        q_hat=q_hat(scores),
+        delta=0.05,
+        n_train={s: 1 for s in parts},
+    )
+
+
+def test_shipped_calibration_is_a_full_calibration_of_every_scenario():
+    cal = shipped_calibration()
+    assert cal.n_cal == N_CAL and cal.delta == 0.05
+    assert cal.parts == SCENARIOS
+    assert np.isfinite(cal.q_hat), "the shipped calibration must give finite margins"
+    assert cal.settings["predictor"] == "world_model"
+    assert cal.settings["first_seed"] >= 100
+    for s in SCENARIOS:
+        assert cal.index_sets[s].object_ids == scenario_index_set(s).object_ids
+        assert np.all(cal.sigma[s] >= 1e-3)
+
+
+def test_pss_episode_adds_the_calibrated_margin():
+    from pss_drake.diagrams.methods import METHODS
+    from pss_drake.diagrams.pss import build_pss_episode
+
+    assert "pss" in METHODS
+    cal = _calibration()
+    episode = build_pss_episode(case_by_id("ceiling_03"), calibration=cal)
+    simulator = Simulator(episode.diagram)
+    simulator.AdvanceTo(2.05)
+    root = simulator.get_context()
+    occupancy_system = episode.diagram.GetSubsystemByName("conformal_occupancy")
+    assert occupancy_system.calibration is cal.part("ceiling")
+    context = occupancy_system.GetMyContextFromRoot(root)
+    occupancy = occupancy_system.GetOutputPort("occupancy").Eval(context)
+    prediction = occupancy_system.GetInputPort("prediction").Eval(context)
+    tracks = occupancy_system.GetInputPort("tracks").Eval(context)
+    assert prediction.valid and not occupancy.is_whole_plane
+    bare = predicted_occupancy(prediction, tracks, occupancy_system.inventory)
+    disk = occupancy.radii > 0
+    assert disk.any(), "a level panel in the fall window carries disks"
+    np.testing.assert_allclose(
+        occupancy.radii[disk] - bare.radii[disk], cal.q_hat * 0.05, rtol=1e-9
+    )
+    predictor = episode.diagram.GetSubsystemByName("event_predictor")
+    assert predictor.predictor.name == "world_model"
+
+
+def test_pss_needs_a_calibration_of_the_case_scenario():
+    from pss_drake.diagrams.pss import build_pss_episode
+
+    parts = {"ceiling": scenario_index_set("ceiling")}
+    scores = np.linspace(0.0, 1.0, 40)
+    from pss_drake.conformal import q_hat
+
+    ceiling_only = CalibrationSet(
+        index_sets=parts,
+        sigma={"ceiling": np.full(parts["ceiling"].shape, 0.1)},
+        scores={"ceiling": scores},
+        q_hat=q_hat(scores),
+        delta=0.05,
+        n_train={"ceiling": 1},
+    )
+    with pytest.raises(CalibrationError, match="no calibrated part 'stack'"):
+        build_pss_episode(case_by_id("stack_00"), calibration=ceiling_only)
+
+
+def test_demo_trace_finds_the_first_braking_after_the_warm_up():
+    from pss_drake.diagrams.demo import Trace, summary_rows
+
+    trace = Trace(
+        times=[0.5, 1.0, 2.0, 3.0], speed=[0.0, 0.3, 0.4, 0.1], braking=[True, False, True, True]
+    )
+    assert trace.braking_start() == 2.0
+    assert Trace([1.0], [0.2], [False]).braking_start() is None
+    row = {
+        "safe": True,
+        "goal_reached": True,
+        "time_to_goal": 12.0,
+        "min_clearance": 0.3,
+        "first_hazard_contact_time": None,
+    }
+    [summary] = summary_rows({"pss": row}, {"pss": trace}, detached=6.0)
+    assert summary["braking_start"] == 2.0 and summary["brakes_before_detachment"] is True
