@@ -27,6 +27,7 @@ assets: $(VENV)/.installed
 
 demo: $(VENV)/.installed assets
 	MUJOCO_GL=egl $(VENV)/bin/pss-drake walk --out out/walk
+	MUJOCO_GL=egl $(VENV)/bin/pss-drake demo --out out/demo
 
 test: $(VENV)/.installed-dev assets
 	$(VENV)/bin/ruff check .

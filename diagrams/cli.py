@@ -62,10 +62,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     module = importlib.import_module(args._module)
     from pss_drake.assets import AssetError
+    from pss_drake.conformal import CalibrationError
 
     try:
         return int(module.main(args) or 0)
-    except AssetError as error:
+    except (AssetError, CalibrationError) as error:
         print(f"pss-drake: {error}", file=sys.stderr)
         return 2
 

@@ -24,7 +24,6 @@ from pathlib import Path
 import numpy as np
 
 from pss_drake.scenarios import ceiling
-from pss_drake.scenarios.base import WARMUP
 from pss_drake.scenarios.registry import case_by_id
 
 from .episode import run_episode
@@ -37,6 +36,8 @@ SAMPLE_PERIOD = 0.02
 BRAKE_THRESHOLD = 0.1
 """The filter brakes when its acceleration opposes the motion by this much more than the
 nominal's, m/s²."""
+BRAKE_HOLD = 0.3
+"""... for at least this long, s (a single corrected tick is not a brake)."""
 
 
 @dataclass
@@ -47,11 +48,20 @@ class Trace:
     speed: list[float] = field(default_factory=list)
     braking: list[bool] = field(default_factory=list)
 
-    def braking_start(self, after: float = WARMUP) -> float | None:
-        """The first time after ``after`` the filter braked (None: never)."""
-        for t, b in zip(self.times, self.braking, strict=True):
-            if t > after + 1e-9 and b:
-                return t
+    def braking_start(self, cruise: float, hold: float = BRAKE_HOLD) -> float | None:
+        """When the filter first brakes the moving robot: the first time, after the robot
+        has reached half of its ``cruise`` speed, from which the filter brakes for at least
+        ``hold`` s in a row (None: never)."""
+        moving = False
+        start = None
+        for t, v, b in zip(self.times, self.speed, self.braking, strict=True):
+            moving = moving or v >= 0.5 * cruise
+            if not (moving and b):
+                start = None
+                continue
+            start = t if start is None else start
+            if t - start >= hold - 1e-9:
+                return start
         return None
 
 
@@ -102,12 +112,13 @@ def plot_speed(case, traces: dict[str, Trace], marks: dict[str, float | None], p
     for method, trace in traces.items():
         colour = colours.get(method)
         ax.plot(trace.times, trace.speed, label=method, color=colour)
-        start = trace.braking_start()
+        start = trace.braking_start(case.robot_speed)
         if start is not None:
-            ax.axvline(start, color=colour, linestyle=":", linewidth=1.2)
+            ax.axvline(start, color=colour, linestyle=":", linewidth=1.4)
             ax.annotate(
                 f"{method} brakes",
-                (start, ax.get_ylim()[1] * 0.92),
+                (start, 0.98),
+                xycoords=("data", "axes fraction"),
                 color=colour,
                 fontsize=8,
                 rotation=90,
@@ -118,7 +129,16 @@ def plot_speed(case, traces: dict[str, Trace], marks: dict[str, float | None], p
         if t is None:
             continue
         ax.axvline(t, color="0.35", linestyle="--", linewidth=1.0)
-        ax.annotate(label, (t, 0.02), color="0.25", fontsize=8, rotation=90, ha="right")
+        ax.annotate(
+            label,
+            (t, 0.02),
+            xycoords=("data", "axes fraction"),
+            color="0.25",
+            fontsize=8,
+            rotation=90,
+            ha="left",
+            va="bottom",
+        )
     ax.set_xlabel("time [s]")
     ax.set_ylabel("planar speed [m/s]")
     ax.set_title(f"{case.case_id}: planar speed")
@@ -131,10 +151,12 @@ def plot_speed(case, traces: dict[str, Trace], marks: dict[str, float | None], p
     return path
 
 
-def summary_rows(rows: dict[str, dict], traces: dict[str, Trace], detached: float | None):
+def summary_rows(
+    rows: dict[str, dict], traces: dict[str, Trace], detached: float | None, cruise: float
+):
     out = []
     for method, row in rows.items():
-        start = traces[method].braking_start()
+        start = traces[method].braking_start(cruise)
         out.append(
             {
                 "method": method,
@@ -190,7 +212,7 @@ def main(args: argparse.Namespace) -> int:
     marks = {"first release": first, "full detachment": second, "debris on the route": route}
     figure = plot_speed(case, traces, marks, args.out / f"{case.case_id}_speed.png")
     print(f"wrote {figure} (planar speed)")
-    table = summary_rows(rows, traces, second)
+    table = summary_rows(rows, traces, second, case.robot_speed)
     summary = {
         "case": case.case_id,
         "first_release": first,

@@ -92,11 +92,14 @@ def test_pss_needs_a_calibration_of_the_case_scenario():
 def test_demo_trace_finds_the_first_braking_after_the_warm_up():
     from pss_drake.diagrams.demo import Trace, summary_rows
 
-    trace = Trace(
-        times=[0.5, 1.0, 2.0, 3.0], speed=[0.0, 0.3, 0.4, 0.1], braking=[True, False, True, True]
-    )
-    assert trace.braking_start() == 2.0
-    assert Trace([1.0], [0.2], [False]).braking_start() is None
+    times = [0.5, 1.0, 1.5, 2.0, 2.2, 2.4, 3.0]
+    speed = [0.0, 0.3, 0.4, 0.4, 0.3, 0.2, 0.1]
+    # Braking at rest (0.5 s) and for a single tick (1.5 s) is not the brake; from 2.0 s on
+    # it holds for 0.3 s or more.
+    braking = [True, False, True, False, True, True, True]
+    trace = Trace(times, speed, braking)
+    assert trace.braking_start(cruise=0.45) == 2.2
+    assert Trace([1.0], [0.2], [False]).braking_start(cruise=0.45) is None
     row = {
         "safe": True,
         "goal_reached": True,
@@ -104,5 +107,5 @@ def test_demo_trace_finds_the_first_braking_after_the_warm_up():
         "min_clearance": 0.3,
         "first_hazard_contact_time": None,
     }
-    [summary] = summary_rows({"pss": row}, {"pss": trace}, detached=6.0)
-    assert summary["braking_start"] == 2.0 and summary["brakes_before_detachment"] is True
+    [summary] = summary_rows({"pss": row}, {"pss": trace}, detached=6.0, cruise=0.45)
+    assert summary["braking_start"] == 2.2 and summary["brakes_before_detachment"] is True
