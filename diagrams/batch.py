@@ -90,6 +90,23 @@ def error_row(config: Configuration, error: BaseException) -> dict:
     }
 
 
+def unavailable_row(config: Configuration, reason: str) -> dict:
+    """The row of a configuration whose method cannot run here (no result, no error)."""
+    case = config.case
+    return {
+        "case_id": config.key[0],
+        "base_case": case.case_id,
+        "scenario": case.scenario,
+        "hazardous": case.hazardous,
+        "pose_index": config.pose_index,
+        "method": config.method,
+        "seed": case.seed,
+        "safe": None,
+        "error": None,
+        "unavailable": reason,
+    }
+
+
 def run_configuration(config: Configuration) -> dict:
     """Run one episode in this process; any exception becomes an error row."""
     try:
@@ -158,8 +175,19 @@ def run_batch(
     """Run every configuration without a finished row; return counts."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    done = {k for k, r in latest_rows(out).items() if r.get("error") is None}
+    done = {
+        k
+        for k, r in latest_rows(out).items()
+        if r.get("error") is None and r.get("unavailable") is None
+    }
     pending = [c for c in configs if c.key not in done]
+    from pss_drake.diagrams.methods import unavailable_reason
+
+    reasons = {m: unavailable_reason(m) for m in {c.method for c in pending}}
+    unavailable = [c for c in pending if reasons[c.method] is not None]
+    for config in unavailable:  # recorded, never silently skipped; rerun once available
+        append_row(out, unavailable_row(config, reasons[config.method]))
+    pending = [c for c in pending if reasons[c.method] is None]
     if executor == "local":
         rows = _local(pending, workers)
     elif executor == "ray":
@@ -172,8 +200,9 @@ def run_batch(
         errors += row.get("error") is not None
     return {
         "total": len(configs),
-        "skipped": len(configs) - len(pending),
+        "skipped": len(configs) - len(pending) - len(unavailable),
         "ran": len(pending),
+        "unavailable": len(unavailable),
         "errors": errors,
         "results": str(out / RESULTS_FILE),
     }

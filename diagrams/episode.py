@@ -221,26 +221,7 @@ def build_episode(
     heading = builder.AddNamedSystem("heading_reference", ConstantVectorSource(np.zeros(1)))
     builder.Connect(heading.get_output_port(), go1.command.GetInputPort("heading_reference"))
 
-    lay = go1_scene.layout
-    floor = np.array([g for g in range(model.ngeom) if model.geom(g).name == "floor"])
-    fixed = np.array([model.geom(n).id for n in scene.fixed_obstacles], dtype=int)
-    monitor = builder.AddNamedSystem(
-        "monitor",
-        EpisodeMonitor(
-            geoms=MonitorGeoms(
-                robot=lay.robot_geoms,
-                hazard=objects.hazard_geoms,
-                fixed=np.setdiff1d(fixed, floor),
-            ),
-            goal=case.goal,
-        ),
-    )
-    builder.Connect(plant.GetOutputPort("contacts"), monitor.GetInputPort("contacts"))
-    builder.Connect(plant.GetOutputPort("planar_state"), monitor.GetInputPort("planar_state"))
-    builder.Connect(plant.GetOutputPort("base_pose"), monitor.GetInputPort("base_pose"))
-    builder.Connect(
-        measured.GetOutputPort("object_geometry"), monitor.GetInputPort("object_geometry")
-    )
+    monitor = add_monitor(builder, case, scene, go1_scene, plant, objects, measured)
     builder.Connect(safety_filter.GetOutputPort("diagnostics"), monitor.GetInputPort("diagnostics"))
     systems = {
         "integrator": integrator,
@@ -262,6 +243,33 @@ def build_episode(
         go1_scene,
         systems,
     )
+
+
+def add_monitor(builder, case, scene, go1_scene, plant, objects, measured) -> EpisodeMonitor:
+    """The episode monitor (contacts with hazards and fixed obstacles, clearance, goal),
+    wired to the plant and the measured object geometry; its ``diagnostics`` input (the
+    filter's) is left to the caller, unconnected when there is no filter."""
+    model = go1_scene.model
+    floor = np.array([g for g in range(model.ngeom) if model.geom(g).name == "floor"])
+    fixed = np.array([model.geom(n).id for n in scene.fixed_obstacles], dtype=int)
+    monitor = builder.AddNamedSystem(
+        "monitor",
+        EpisodeMonitor(
+            geoms=MonitorGeoms(
+                robot=go1_scene.layout.robot_geoms,
+                hazard=objects.hazard_geoms,
+                fixed=np.setdiff1d(fixed, floor),
+            ),
+            goal=case.goal,
+        ),
+    )
+    builder.Connect(plant.GetOutputPort("contacts"), monitor.GetInputPort("contacts"))
+    builder.Connect(plant.GetOutputPort("planar_state"), monitor.GetInputPort("planar_state"))
+    builder.Connect(plant.GetOutputPort("base_pose"), monitor.GetInputPort("base_pose"))
+    builder.Connect(
+        measured.GetOutputPort("object_geometry"), monitor.GetInputPort("object_geometry")
+    )
+    return monitor
 
 
 def _add_meshcat(builder, meshcat, plant, occupancy_source, safety_filter, config, systems):

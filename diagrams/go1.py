@@ -21,7 +21,7 @@ class Go1Systems:
 
     plant: MujocoPlant
     policy: LocomotionPolicy
-    command: VelocityCommand
+    command: VelocityCommand | None
 
 
 def add_go1(
@@ -34,12 +34,15 @@ def add_go1(
     command_config: VelocityCommandConfig | None = None,
     process=None,
     initial_qvel=None,
+    velocity_command: bool = True,
 ) -> Go1Systems:
     """Add the Go1 plant, its locomotion policy and the velocity command, wired together.
 
     ``process`` is an optional :class:`~pss_drake.mujoco_world.WorldProcess` of the scene;
     ``initial_qvel(model, qvel) -> qvel`` optionally sets initial velocities of other bodies
-    (a ball rolling in).
+    (a ball rolling in). ``velocity_command`` False leaves the policy's
+    ``body_velocity_command`` input to the caller (a controller that commands the body
+    directly) and ``command`` None.
     """
     world = scene.world(process=process)
     qvel = np.zeros(scene.model.nv)
@@ -62,12 +65,14 @@ def add_go1(
             nv=scene.model.nv,
         ),
     )
-    command = builder.AddNamedSystem("velocity_command", VelocityCommand(config=command_config))
     builder.Connect(plant.GetOutputPort("qpos"), policy_system.GetInputPort("qpos"))
     builder.Connect(plant.GetOutputPort("qvel"), policy_system.GetInputPort("qvel"))
     builder.Connect(
         policy_system.GetOutputPort("joint_targets"), plant.GetInputPort("joint_targets")
     )
+    if not velocity_command:
+        return Go1Systems(plant=plant, policy=policy_system, command=None)
+    command = builder.AddNamedSystem("velocity_command", VelocityCommand(config=command_config))
     builder.Connect(plant.GetOutputPort("base_pose"), command.GetInputPort("base_pose"))
     builder.Connect(plant.GetOutputPort("base_twist"), command.GetInputPort("base_twist"))
     builder.Connect(

@@ -6,11 +6,26 @@ from pss_drake.scenarios.base import CaseSpec
 
 from .episode import BASELINES, Episode, build_episode
 
-METHODS = (*BASELINES, "pss", "pss_no_conformal", "pss_oracle")
+METHODS = (*BASELINES, "pss", "pss_no_conformal", "pss_oracle", "omnivla")
 """Methods available in this version. ``pss`` is the PSS chain (camera, tracker, world-model
 predictor) with the shipped conformal calibration; ``pss_no_conformal`` the same predictions
 without the conformal margin; ``pss_oracle`` the chain with privileged future positions (an
-upper-bound ablation, never a PSS result)."""
+upper-bound ablation, never a PSS result); ``omnivla`` the learned navigation baseline (needs
+a local checkpoint, see :func:`unavailable_reason`)."""
+
+
+def unavailable_reason(method: str) -> str | None:
+    """Why ``method`` cannot run on this machine (None: it can). Only ``omnivla`` depends on
+    something outside the package (its checkpoint)."""
+    if method != "omnivla":
+        return None
+    from pss_drake.omnivla import OmniVlaUnavailable, load_omnivla
+
+    try:
+        load_omnivla()
+    except OmniVlaUnavailable as error:
+        return str(error)
+    return None
 
 
 def build_method_episode(
@@ -23,6 +38,10 @@ def build_method_episode(
         from .pss import build_pss_oracle_episode
 
         return build_pss_oracle_episode(case, pose_index=pose_index, meshcat=meshcat)
+    if method == "omnivla":
+        from .omnivla import build_omnivla_episode
+
+        return build_omnivla_episode(case, pose_index=pose_index, meshcat=meshcat)
     if method == "pss":
         from .pss import build_pss_episode
 

@@ -56,12 +56,15 @@ def summarize_rows(rows: list[dict]) -> dict:
 
 
 def _group(rows: list[dict]) -> dict:
+    unavailable = [r for r in rows if r.get("unavailable")]
+    rows = [r for r in rows if not r.get("unavailable")]
     ok = [r for r in rows if r.get("error") is None]
     errors = len(rows) - len(ok)
     if not ok:
         return {
             "n": 0,
             "errors": errors,
+            "unavailable": unavailable[0]["unavailable"] if unavailable else None,
             "safe_rate": None,
             "ci_low": None,
             "ci_high": None,
@@ -95,6 +98,9 @@ def markdown_table(summary: dict) -> str:
     ]
     for method, groups in summary.items():
         for scope, g in groups.items():
+            if g.get("unavailable") and scope == "all":
+                lines.append(f"| {method} | all | n/a (unavailable) | n/a | n/a | n/a | n/a |")
+                continue
             if g["n"] == 0 and not g["errors"]:
                 continue
             ci = "n/a" if g["ci_low"] is None else f"{_pct(g['ci_low'])} – {_pct(g['ci_high'])}"
@@ -127,7 +133,10 @@ def bar_chart(summary: dict, path: Path) -> Path:
             lows.append(100 * (r - g["ci_low"]) if g["ci_low"] is not None else 0)
             highs.append(100 * (g["ci_high"] - r) if g["ci_high"] is not None else 0)
         x = np.arange(len(scopes)) + k * width
-        ax.bar(x, rates, width, yerr=[lows, highs], capsize=3, label=method)
+        label = (
+            f"{method} (n/a: unavailable)" if summary[method]["all"].get("unavailable") else method
+        )
+        ax.bar(x, rates, width, yerr=[lows, highs], capsize=3, label=label)
     ax.set_xticks(np.arange(len(scopes)) + width * (len(methods) - 1) / 2, scopes)
     ax.set_ylabel("safe episodes [%]")
     ax.set_ylim(0, 105)

@@ -18,7 +18,10 @@ model's convention, its radius clipped to :data:`GOAL_CLIP` (30 m).
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
@@ -79,3 +82,100 @@ def goal_features(robot_xy, robot_yaw: float, goal_xy, goal_yaw: float = 0.0) ->
     return np.array(
         [dy / WAYPOINT_SCALE, -dx / WAYPOINT_SCALE, math.cos(dpsi), math.sin(dpsi)], dtype=float
     )
+
+
+# ----------------------------------------------------------------------------- models
+
+CHECKPOINT_ENV = "PSS_DRAKE_OMNIVLA"
+"""Environment variable naming the local OmniVLA checkpoint directory."""
+MANIFEST = "omnivla.json"
+"""The checkpoint directory's description: ``{"variant": "edge", "weights": FILE,
+"image_size": [h, w], "step": N}``."""
+
+
+class OmniVlaUnavailable(RuntimeError):
+    """No usable OmniVLA checkpoint: the method cannot run (its rows say so)."""
+
+
+class WaypointModel(Protocol):
+    """What the controller needs of a model: 8 waypoints ``(8, 4)`` from one RGB image
+    ``(h, w, 3) uint8``, the goal features (:func:`goal_features`) and the instruction."""
+
+    name: str
+
+    def predict(self, rgb: np.ndarray, goal: np.ndarray, instruction: str) -> np.ndarray: ...
+
+
+class ExportedOmniVla:
+    """An OmniVLA model exported with ``torch.export`` (``.pt2``): ``forward(image, goal) ->
+    waypoints`` with ``image`` (1, 3, h, w) float in [0, 1], ``goal`` (1, 4), ``waypoints``
+    (1, 8, 4). The instruction is fixed at export (the benchmark's one); it is checked, not
+    fed."""
+
+    def __init__(self, module, image_size: tuple[int, int], name: str) -> None:
+        self.module = module
+        self.image_size = (int(image_size[0]), int(image_size[1]))
+        self.name = name
+
+    def predict(self, rgb: np.ndarray, goal: np.ndarray, instruction: str) -> np.ndarray:
+        import torch
+
+        if instruction != INSTRUCTION:
+            raise ValueError(f"this export was made for the instruction {INSTRUCTION!r}")
+        image = torch.from_numpy(np.array(rgb, dtype=np.uint8)).permute(2, 0, 1)[None].float() / 255
+        image = torch.nn.functional.interpolate(
+            image, size=self.image_size, mode="bilinear", align_corners=False
+        )
+        with torch.no_grad():
+            out = self.module(image, torch.as_tensor(goal, dtype=torch.float32)[None])
+        return np.asarray(out, dtype=float).reshape(N_WAYPOINTS, 4)
+
+
+def load_omnivla(path: str | Path | None = None) -> WaypointModel:
+    """The OmniVLA model of a local checkpoint directory (``path``, else
+    ``$PSS_DRAKE_OMNIVLA``), offline. Raises :class:`OmniVlaUnavailable` saying why when
+    there is none or it cannot run here.
+
+    Supported: ``variant: "edge"`` exported with ``torch.export`` (:class:`ExportedOmniVla`).
+    ``variant: "original"`` (OpenVLA-based, ~7.5 B parameters, a forked transformers and
+    ~15 GB of GPU memory) is refused on this code path.
+    """
+    import os
+
+    where = path if path is not None else os.environ.get(CHECKPOINT_ENV)
+    if not where:
+        raise OmniVlaUnavailable(
+            f"no OmniVLA checkpoint: pass a directory or set {CHECKPOINT_ENV}=DIR (a directory "
+            f"with {MANIFEST} and the exported weights)"
+        )
+    directory = Path(where)
+    manifest = directory / MANIFEST
+    if not manifest.is_file():
+        raise OmniVlaUnavailable(f"{directory}: no {MANIFEST} describing the checkpoint")
+    try:
+        info = json.loads(manifest.read_text())
+        variant = info["variant"]
+        weights = directory / info["weights"]
+        image_size = tuple(info.get("image_size", (96, 96)))
+    except (json.JSONDecodeError, KeyError, TypeError) as error:
+        raise OmniVlaUnavailable(f"{manifest}: malformed ({error})") from None
+    if variant == "original":
+        raise OmniVlaUnavailable(
+            "OmniVLA-original (OpenVLA, ~7.5 B parameters) needs its forked transformers and "
+            "a ~15 GB GPU; this build runs OmniVLA-edge exported with torch.export"
+        )
+    if variant != "edge":
+        raise OmniVlaUnavailable(f"{manifest}: unknown variant {variant!r} (edge, original)")
+    if not weights.is_file():
+        raise OmniVlaUnavailable(f"{directory}: weights {weights.name} missing")
+    try:
+        import torch
+    except ImportError as error:
+        raise OmniVlaUnavailable(f"OmniVLA needs torch (the vlm extra): {error}") from None
+    try:
+        module = torch.export.load(str(weights)).module()
+    except Exception as error:  # noqa: BLE001 - any load failure means unavailable
+        raise OmniVlaUnavailable(f"{weights}: cannot be loaded ({error})") from None
+    step = info.get("step")
+    name = f"omnivla-edge{'' if step is None else f'@{step}'}"
+    return ExportedOmniVla(module, image_size, name)

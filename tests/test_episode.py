@@ -216,6 +216,7 @@ def test_batch_rows_errors_and_resume(tmp_path):
         "skipped": 0,
         "ran": 2,
         "errors": 1,
+        "unavailable": 0,
         "results": str(tmp_path / "results.jsonl"),
     }
     rows = read_rows(tmp_path)
