@@ -26,6 +26,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="simulate this long instead of the case's horizon, s",
     )
     parser.add_argument(
+        "--trace",
+        type=Path,
+        default=None,
+        help="log time series (state, u_nom, u, margins, predictions) to this parquet file",
+    )
+    parser.add_argument(
         "--full",
         action="store_true",
         help="simulate the whole horizon even after the goal is reached",
@@ -43,7 +49,14 @@ def main(args: argparse.Namespace) -> int:
     visualizer = episode.systems.get("visualizer")
     if visualizer is not None:
         visualizer.start_recording()
-    row = run_episode(episode, horizon=args.horizon, stop_at_goal=not args.full)
+    recorder = None
+    if args.trace is not None:
+        from .trace import TraceRecorder
+
+        recorder = TraceRecorder(episode)
+    row = run_episode(episode, horizon=args.horizon, stop_at_goal=not args.full, on_step=recorder)
+    if recorder is not None:
+        print(f"wrote {recorder.save(args.trace)} ({len(recorder.rows)} samples)")
     if visualizer is not None:
         visualizer.stop_recording()
         print(f"wrote {visualizer.write_html(args.meshcat_html)} (Meshcat replay)")
