@@ -23,6 +23,8 @@ from tqdm import tqdm
 from pss_drake.scenarios.base import N_POSES, CaseSpec
 
 RESULTS_FILE = "results.jsonl"
+EPISODES_PER_WORKER = 25
+"""A local worker process is replaced after this many episodes (bounded memory)."""
 
 
 @dataclass(frozen=True)
@@ -124,7 +126,13 @@ def _local(pending: list[Configuration], workers: int) -> Iterator[dict]:
         for config in pending:
             yield run_configuration(config)
         return
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+    # Workers are renewed every EPISODES_PER_WORKER episodes: each episode leaves ~100 MB
+    # behind (its diagram and MuJoCo models are not freed).
+    with ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=get_context("spawn"),
+        max_tasks_per_child=EPISODES_PER_WORKER,
+    ) as pool:
         futures = {pool.submit(run_configuration, c): c for c in pending}
         for future in as_completed(futures):
             try:

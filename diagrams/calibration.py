@@ -210,7 +210,11 @@ def generate(
             progress.update(len(group))
         progress.close()
         return metas
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+    # A fresh process per group: each episode leaves ~100 MB behind (its diagram and MuJoCo
+    # models are not freed), which over a few hundred trajectories exhausts the memory.
+    with ProcessPoolExecutor(
+        max_workers=workers, mp_context=get_context("spawn"), max_tasks_per_child=1
+    ) as pool:
         futures = {pool.submit(_run_and_save, str(directory), g, seed0): g for g in groups.values()}
         for future in as_completed(futures):
             metas.extend(future.result())

@@ -334,6 +334,16 @@ def software_versions() -> dict[str, str]:
     return versions
 
 
+def release_renderers(diagram: Diagram) -> None:
+    """Free the OpenGL contexts of the diagram's cameras (a later render makes new ones).
+    Each holds tens of MB that the garbage collector does not see, so a worker running
+    hundreds of episodes would otherwise run out of memory."""
+    for system in diagram.GetSystems():
+        renderer = getattr(system, "renderer", None)
+        if renderer is not None and hasattr(renderer, "close"):
+            renderer.close()
+
+
 def run_episode(
     episode: Episode,
     *,
@@ -372,6 +382,7 @@ def run_episode(
     wall = time.perf_counter() - start
     if on_finish is not None:
         on_finish(root)
+    release_renderers(episode.diagram)
     sim_time = root.get_time()
     row = {
         "case_id": f"{case.case_id}_p{episode.pose.index}",
