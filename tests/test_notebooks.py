@@ -7,7 +7,12 @@ import pytest
 from nbclient import NotebookClient
 
 # A line each notebook prints when its main result came out (checked below).
-EXPECTED_OUTPUT = {"00_walk": "walked"}
+EXPECTED_OUTPUT = {
+    "00_walk": "walked",
+    "01_build_and_simulate": "predictions accepted",
+    "02_swap_controllers": "compared plain_cbf, backup_cbf, pss",
+    "03_batch_benchmark": "rerun: 4 skipped, 0 run",
+}
 NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
 
 
