@@ -7,7 +7,7 @@ PIP    := $(PY) -m pip --disable-pip-version-check -q
 # multi-GB CUDA build, while 2.13.0 resolves to the CPU build.
 TORCH  ?= torch==2.13.0
 
-.PHONY: demo test lint format assets bench clean
+.PHONY: demo test lint format assets bench benchmark calibrate clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -47,3 +47,12 @@ bench: $(VENV)/.installed assets
 
 clean:
 	rm -rf $(VENV) out build *.egg-info .pytest_cache .ruff_cache
+
+# The full benchmark (every method x 150 configurations, ~35 min on 2 cores) and its summary.
+benchmark: $(VENV)/.installed assets
+	MUJOCO_GL=egl $(VENV)/bin/pss-drake benchmark --methods plain_cbf backup_cbf pss pss_no_conformal pss_oracle omnivla --workers 2 --out out/benchmark
+	$(VENV)/bin/pss-drake summarize out/benchmark
+
+# The shipped conformal calibration (1390 trajectories, ~70 min on 2 cores) and its coverage.
+calibrate: $(VENV)/.installed assets
+	MUJOCO_GL=egl $(VENV)/bin/pss-drake calibrate --workers 2 --coverage --out models/calibration.json

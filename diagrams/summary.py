@@ -148,6 +148,44 @@ def bar_chart(summary: dict, path: Path) -> Path:
     return path
 
 
+RESULT_COLUMNS = (
+    "case_id",
+    "base_case",
+    "scenario",
+    "hazardous",
+    "pose_index",
+    "method",
+    "safe",
+    "hazard_contact",
+    "fixed_obstacle_contact",
+    "goal_reached",
+    "time_to_goal",
+    "min_clearance",
+    "first_hazard_contact_time",
+    "fell",
+    "sim_time",
+    "wall_time",
+    "realtime_factor",
+    "error",
+    "unavailable",
+)
+"""The columns of the per-episode results table (``results.csv``)."""
+
+
+def write_results_csv(rows: list[dict], path: Path) -> Path:
+    """One line per episode (the latest row of each configuration), sorted, small enough to
+    commit: the figures of a row without its traceback and versions."""
+    import csv
+
+    ordered = sorted(rows, key=lambda r: (r["method"], r["case_id"]))
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=RESULT_COLUMNS, extrasaction="ignore")
+        writer.writeheader()
+        for row in ordered:
+            writer.writerow({k: row.get(k) for k in RESULT_COLUMNS})
+    return path
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("directory", type=Path, help="a benchmark output folder")
     parser.add_argument("--json", action="store_true", help="print one JSON object last")
@@ -163,8 +201,9 @@ def main(args: argparse.Namespace) -> int:
     (args.directory / "summary.md").write_text(table + "\n")
     png = bar_chart(summary, args.directory / "safe_rate.png")
     (args.directory / "summary.json").write_text(json.dumps(summary, indent=2))
+    csv = write_results_csv(rows, args.directory / "results.csv")
     print(table)
-    print(f"wrote {args.directory / 'summary.md'}, {png}, {args.directory / 'summary.json'}")
+    print(f"wrote {args.directory / 'summary.md'}, {png}, {args.directory / 'summary.json'}, {csv}")
     if args.json:
         print(
             json.dumps(

@@ -268,6 +268,7 @@ def test_cluster_bootstrap_and_summary(tmp_path, capsys):
     assert b["safe_rate"] == 1.0 and b["ci_low"] == b["ci_high"] == 1.0
     assert (tmp_path / "safe_rate.png").read_bytes()[:4] == b"\x89PNG"
     assert "| a | stack |" in (tmp_path / "summary.md").read_text()
+    assert (tmp_path / "results.csv").read_text().startswith("case_id,base_case,")
     values = np.r_[np.ones(25), np.zeros(25)]
     clusters = np.repeat(np.arange(10), 5)
     lo, hi = summary.cluster_bootstrap(values, clusters)
