@@ -76,7 +76,8 @@ def append_row(directory: Path, row: dict) -> None:
         os.close(fd)
 
 
-def error_row(config: Configuration, error: BaseException) -> dict:
+def _row_without_result(config: Configuration, **fields) -> dict:
+    """A row that identifies its configuration but carries no episode result."""
     case = config.case
     return {
         "case_id": config.key[0],
@@ -87,26 +88,22 @@ def error_row(config: Configuration, error: BaseException) -> dict:
         "method": config.method,
         "seed": case.seed,
         "safe": None,
-        "error": f"{type(error).__name__}: {error}",
-        "traceback": "".join(traceback.format_exception(error)),
+        **fields,
     }
+
+
+def error_row(config: Configuration, error: BaseException) -> dict:
+    """The row of an episode that raised: the error and its traceback."""
+    return _row_without_result(
+        config,
+        error=f"{type(error).__name__}: {error}",
+        traceback="".join(traceback.format_exception(error)),
+    )
 
 
 def unavailable_row(config: Configuration, reason: str) -> dict:
     """The row of a configuration whose method cannot run here (no result, no error)."""
-    case = config.case
-    return {
-        "case_id": config.key[0],
-        "base_case": case.case_id,
-        "scenario": case.scenario,
-        "hazardous": case.hazardous,
-        "pose_index": config.pose_index,
-        "method": config.method,
-        "seed": case.seed,
-        "safe": None,
-        "error": None,
-        "unavailable": reason,
-    }
+    return _row_without_result(config, error=None, unavailable=reason)
 
 
 def run_configuration(config: Configuration) -> dict:
