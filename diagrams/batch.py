@@ -123,19 +123,19 @@ def _local(pending: list[Configuration], workers: int) -> Iterator[dict]:
         for config in pending:
             yield run_configuration(config)
         return
-    # Workers are renewed every EPISODES_PER_WORKER episodes: each episode leaves ~100 MB
-    # behind (its diagram and MuJoCo models are not freed).
-    with ProcessPoolExecutor(
-        max_workers=workers,
-        mp_context=get_context("spawn"),
-        max_tasks_per_child=EPISODES_PER_WORKER,
-    ) as pool:
-        futures = {pool.submit(run_configuration, c): c for c in pending}
-        for future in as_completed(futures):
-            try:
-                yield future.result()
-            except Exception as error:  # noqa: BLE001 - a dead worker is an error row too
-                yield error_row(futures[future], error)
+    # A fresh pool for every EPISODES_PER_WORKER episodes per worker: each episode leaves
+    # ~100 MB behind (its diagram and MuJoCo models are not freed). (The pool's own
+    # max_tasks_per_child hung after the first renewal on Python 3.11.)
+    chunk = workers * EPISODES_PER_WORKER
+    for first in range(0, len(pending), chunk):
+        part = pending[first : first + chunk]
+        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+            futures = {pool.submit(run_configuration, c): c for c in part}
+            for future in as_completed(futures):
+                try:
+                    yield future.result()
+                except Exception as error:  # noqa: BLE001 - a dead worker is an error row too
+                    yield error_row(futures[future], error)
 
 
 def _ray(pending: list[Configuration], workers: int, address: str | None) -> Iterator[dict]:
