@@ -37,8 +37,11 @@ def pss_perception(
     the oracle upper bound only)."""
 
     def add(ctx: PerceptionContext) -> ConformalOccupancy:
-        builder = ctx.builder
-        objects = placed_inventory(ctx.model, ctx.scene.objects)
+        builder, objects = ctx.builder, ctx.scene.objects
+        # The predictor is told where each object was placed (it may answer for one it has
+        # not seen yet); the occupancy is built from what was seen only: an answer that
+        # rests on an unseen object is the whole plane, as the calibration scores it.
+        inventory = placed_inventory(ctx.model, objects)
         camera = None
         if privileged_tracks:
             tracker = builder.AddNamedSystem(
@@ -55,7 +58,7 @@ def pss_perception(
             EventPredictor(
                 predictor=make_predictor(ctx),
                 scenario=ctx.case.scenario,
-                inventory=objects,
+                inventory=inventory,
                 latency=latency,
                 calibration=calibration,
                 filter_config=ctx.filter_config,
