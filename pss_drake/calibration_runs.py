@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -143,24 +143,12 @@ def object_truth(
     return ObjectTruth(tuple(o.object_id for o in objects), times, xy, lowest)
 
 
-@dataclass(frozen=True, eq=False)
-class TrajectoryErrors:
-    """One calibration trajectory's error entries on its scenario's index set.
-
-    ``errors`` (n_obj, n_obs, n_fut) [m] (inf: missing or uncovered; NaN: past the
-    horizon); ``meta``: where it came from (case, pose, seed) and how it went.
-    """
-
-    scenario: str
-    errors: np.ndarray
-    meta: dict = field(default_factory=dict)
-
-
 def workspace(case) -> tuple[float, float, float]:
     """The planar region the robot can reach in an episode of ``case``: ``(x_min, x_max,
     y_max)``, from :data:`WORKSPACE_MARGIN` behind the start to as far past the goal, within
-    :data:`WORKSPACE_HALF_WIDTH` of the route line (the Backup CBF only brakes; the nominal
-    controller holds the line)."""
+    :data:`WORKSPACE_HALF_WIDTH` of the route line. An assumption about the closed loop, not
+    checked per episode: the Backup CBF only brakes, and the waypoint planner's detours
+    around debris stay within it."""
     return (
         float(case.start_x) - WORKSPACE_MARGIN,
         float(case.goal[0]) + WORKSPACE_MARGIN,
@@ -210,7 +198,7 @@ def trajectory_errors(
         true_low = truth.lowest[np.maximum(at, 0)][:, truth_col] <= config.low_height
         if region is not None:
             x_min, x_max, y_max = region
-            r = np.array([o.radius for o in inventory])[None]
+            r = np.array([obj.radius for obj in inventory])[None]
             reach = (
                 (true_xy[..., 0] + r >= x_min)
                 & (true_xy[..., 0] - r <= x_max)
