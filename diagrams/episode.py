@@ -136,26 +136,12 @@ def build_episode(
     model = go1_scene.model
     pose = start_pose(case, pose_index)
     builder = DiagramBuilder()
-    go1 = add_go1(
-        builder,
-        go1_scene,
-        start_xy=pose.xy,
-        start_yaw=pose.yaw,
-        policy=policy,
-        process=scene.process,
-        initial_qvel=scene.initial_qvel,
-    )
+    go1 = add_episode_go1(builder, scene, go1_scene, pose, policy=policy)
     plant = go1.plant
-    objects = ObjectGeoms.from_model(model, scene.objects)
+    objects, measured = add_object_geometry(builder, case, scene, plant)
     horizon = BACKUP_HORIZON.get(case.scenario, DEFAULT_BACKUP_HORIZON)
     config = filter_config or FilterConfig(backup_horizon=horizon)
     static = fixed_obstacles(model, scene.fixed_obstacles)
-
-    measured = builder.AddNamedSystem(
-        "object_geometry",
-        CurrentGeometry(model=plant.world.model, objects=objects, horizon=horizon),
-    )
-    builder.Connect(plant.GetOutputPort("state"), measured.GetInputPort("state"))
 
     # Filter state: measured position, commanded velocity.
     integrator = builder.AddNamedSystem("acceleration_integrator", AccelerationIntegrator())
@@ -243,6 +229,33 @@ def build_episode(
         go1_scene,
         systems,
     )
+
+
+def add_episode_go1(builder, scene, go1_scene, pose: StartPose, **kwargs) -> Go1Systems:
+    """The Go1 of an episode (:func:`~pss_drake.diagrams.go1.add_go1`) at its start pose, with
+    the scene's hidden process and initial object velocities; ``kwargs`` go to ``add_go1``."""
+    return add_go1(
+        builder,
+        go1_scene,
+        start_xy=pose.xy,
+        start_yaw=pose.yaw,
+        process=scene.process,
+        initial_qvel=scene.initial_qvel,
+        **kwargs,
+    )
+
+
+def add_object_geometry(builder, case, scene, plant) -> tuple[ObjectGeoms, CurrentGeometry]:
+    """The objects' geoms and the measured-geometry system (the baselines' occupancy and the
+    monitor's clearance), wired to the plant's state."""
+    objects = ObjectGeoms.from_model(plant.world.model, scene.objects)
+    horizon = BACKUP_HORIZON.get(case.scenario, DEFAULT_BACKUP_HORIZON)
+    measured = builder.AddNamedSystem(
+        "object_geometry",
+        CurrentGeometry(model=plant.world.model, objects=objects, horizon=horizon),
+    )
+    builder.Connect(plant.GetOutputPort("state"), measured.GetInputPort("state"))
+    return objects, measured
 
 
 def add_monitor(builder, case, scene, go1_scene, plant, objects, measured) -> EpisodeMonitor:

@@ -12,22 +12,19 @@ unavailable (never a stand-in policy under its name).
 
 from __future__ import annotations
 
-from pss_drake.current_geometry import ObjectGeoms
 from pss_drake.omnivla import WaypointModel, load_omnivla
 from pss_drake.scenarios.base import WARMUP, CaseSpec
-from pss_drake.systems.episode import CurrentGeometry
 from pss_drake.systems.omnivla import OmniVlaController
 from pss_drake.systems.perception import RgbdCamera
 
 from .episode import (
-    BACKUP_HORIZON,
-    DEFAULT_BACKUP_HORIZON,
     Episode,
+    add_episode_go1,
     add_monitor,
+    add_object_geometry,
     episode_scene,
     start_pose,
 )
-from .go1 import add_go1
 
 
 def build_omnivla_episode(
@@ -40,15 +37,7 @@ def build_omnivla_episode(
     scene, go1_scene = episode_scene(case)
     pose = start_pose(case, pose_index)
     builder = DiagramBuilder()
-    go1 = add_go1(
-        builder,
-        go1_scene,
-        start_xy=pose.xy,
-        start_yaw=pose.yaw,
-        process=scene.process,
-        initial_qvel=scene.initial_qvel,
-        velocity_command=False,
-    )
+    go1 = add_episode_go1(builder, scene, go1_scene, pose, velocity_command=False)
     plant = go1.plant
     world_model = plant.world.model
     camera = builder.AddNamedSystem(
@@ -64,12 +53,7 @@ def build_omnivla_episode(
         controller.GetOutputPort("body_velocity_command"),
         go1.policy.GetInputPort("body_velocity_command"),
     )
-    objects = ObjectGeoms.from_model(world_model, scene.objects)
-    horizon = BACKUP_HORIZON.get(case.scenario, DEFAULT_BACKUP_HORIZON)
-    measured = builder.AddNamedSystem(
-        "object_geometry", CurrentGeometry(model=world_model, objects=objects, horizon=horizon)
-    )
-    builder.Connect(plant.GetOutputPort("state"), measured.GetInputPort("state"))
+    objects, measured = add_object_geometry(builder, case, scene, plant)
     monitor = add_monitor(builder, case, scene, go1_scene, plant, objects, measured)
     systems = {"camera": camera, "controller": controller, "object_geometry": measured}
     if meshcat is not None:
