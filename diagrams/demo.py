@@ -28,6 +28,7 @@ from pss_drake.scenarios.registry import case_by_id
 
 from .episode import run_episode
 from .methods import build_method_episode
+from .trace import TraceRecorder
 
 DEMO_CASE = "ceiling_00"
 DEMO_METHODS = ("backup_cbf", "pss")
@@ -47,6 +48,20 @@ class Trace:
     times: list[float] = field(default_factory=list)
     speed: list[float] = field(default_factory=list)
     braking: list[bool] = field(default_factory=list)
+
+    @staticmethod
+    def from_frame(frame) -> Trace:
+        """From an episode trace (:class:`~pss_drake.diagrams.trace.TraceRecorder`): the
+        filter brakes where ``u_nom - u`` opposes the motion by more than
+        :data:`BRAKE_THRESHOLD` (along +x while the robot is nearly still)."""
+        v = frame[["vx", "vy"]].to_numpy()
+        speed = np.linalg.norm(v, axis=1)
+        heading = np.where(
+            (speed > 0.05)[:, None], v / np.maximum(speed, 1e-12)[:, None], [1.0, 0.0]
+        )
+        du = frame[["u_nom_x", "u_nom_y"]].to_numpy() - frame[["u_x", "u_y"]].to_numpy()
+        braking = np.nan_to_num(np.sum(du * heading, axis=1), nan=0.0) > BRAKE_THRESHOLD
+        return Trace(frame["t"].tolist(), speed.tolist(), braking.tolist())
 
     def braking_start(self, cruise: float, hold: float = BRAKE_HOLD) -> float | None:
         """When the filter first brakes the moving robot: the first time, after the robot
@@ -68,28 +83,7 @@ class Trace:
 def run_traced(case, method: str, out: Path, meshcat=None) -> tuple[dict, Trace, Path | None]:
     """Run ``method`` on ``case`` over the whole horizon, recording a replay and a trace."""
     episode = build_method_episode(case, method, meshcat=meshcat)
-    plant, safety_filter = episode.go1.plant, episode.safety_filter
-    trace = Trace()
-    contexts: dict = {}
-
-    def sample(root) -> None:
-        t = root.get_time()
-        if trace.times and t < trace.times[-1] + SAMPLE_PERIOD - 1e-9:
-            return
-        if "plant" not in contexts:
-            contexts["plant"] = plant.GetMyContextFromRoot(root)
-            contexts["filter"] = safety_filter.GetMyContextFromRoot(root)
-        x = plant.GetOutputPort("planar_state").Eval(contexts["plant"])
-        u = safety_filter.GetOutputPort("u").Eval(contexts["filter"])
-        u_nom = safety_filter.GetInputPort("u_nom").Eval(contexts["filter"])
-        v = np.asarray(x[2:4])
-        speed = float(np.linalg.norm(v))
-        heading = v / speed if speed > 0.05 else np.array([1.0, 0.0])
-        braking = float(np.dot(u_nom - u, heading)) > BRAKE_THRESHOLD
-        trace.times.append(t)
-        trace.speed.append(speed)
-        trace.braking.append(bool(braking))
-
+    sample = TraceRecorder(episode, period=SAMPLE_PERIOD)
     visualizer = episode.systems.get("visualizer")
     if visualizer is not None:
         visualizer.start_recording()
@@ -98,7 +92,7 @@ def run_traced(case, method: str, out: Path, meshcat=None) -> tuple[dict, Trace,
     if visualizer is not None:
         visualizer.stop_recording()
         html = visualizer.write_html(out / f"{case.case_id}_{method}.html")
-    return row, trace, html
+    return row, Trace.from_frame(sample.frame()), html
 
 
 def plot_speed(case, traces: dict[str, Trace], marks: dict[str, float | None], path: Path) -> Path:
