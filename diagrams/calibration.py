@@ -114,7 +114,6 @@ def run_trajectory(spec: TrajectorySpec) -> tuple[np.ndarray, dict]:
     episode = build_episode(
         case, "pss_no_conformal", pose_index=spec.pose_index, perception=perception
     )
-    # Simulate a little past the horizon so the state at the horizon is logged too.
     logged = {}
 
     def read_log(root) -> None:
@@ -122,6 +121,7 @@ def run_trajectory(spec: TrajectorySpec) -> tuple[np.ndarray, dict]:
         logged["times"] = np.array(sink.sample_times())
         logged["states"] = np.array(sink.data()).T
 
+    # Simulate a little past the horizon so the state at the horizon is logged too.
     row = run_episode(
         episode,
         horizon=case.horizon + 0.5 * TRUTH_PERIOD,
