@@ -61,15 +61,19 @@ class CameraMount:
     the body's -y axis, rad. The image's horizontal axis stays the body's -y (no roll).
 
     Default: 0.30 m ahead of the trunk's origin and 0.05 m above it (the Go1's head geoms end
-    at x = 0.28 m, so the robot does not see itself), pitched up 25 deg. With the default
-    100 deg vertical field of view and the trunk ~0.30 m up, the centre column sees from
-    25 deg below the horizon (the floor from ~0.75 m ahead) to 75 deg above it: a panel 2 m
-    up across the route stays in view until it is ~0.6 m ahead (measured on ``ceiling_03``).
+    at x = 0.28 m, so the robot does not see itself), pitched up 15 deg. With the default
+    110 deg vertical field of view and the camera ~0.35 m up, the centre column sees from
+    40 deg below the horizon (the floor from ~0.4 m ahead of the camera, ~0.7 m ahead of the
+    trunk) to 70 deg above it: a panel 2 m up across the route stays in view until it is
+    ~0.6 m ahead. The floor must be seen that close: a robot braked in front of a fallen
+    fixture stops ~1 m from its centre, and with the earlier 25 deg / 100 deg (floor from
+    ~0.95 m ahead of the trunk) the debris lay in the blind spot, its track left at a
+    mid-fall sample ~0.6 m off.
     """
 
     body: str = TRUNK
     p_BC: tuple[float, float, float] = (0.30, 0.0, 0.05)
-    pitch: float = float(np.radians(25.0))
+    pitch: float = float(np.radians(15.0))
 
     def X_BC(self) -> np.ndarray:
         """The optical frame in the body frame, (4, 4)."""
@@ -87,9 +91,9 @@ class CameraMount:
 class CameraConfig:
     """The head camera's image and optics.
 
-    Default: 160 x 120 pixels (DESIGN.md), 100 deg vertical field of view (115 deg
-    horizontal; focal length 50.3 px: an object 1 m ahead at the camera's height is in view
-    out to |y| ~ 1.4 m), 20 Hz, clipping planes at 0.05 m and 20 m (the scenes are under
+    Default: 160 x 120 pixels (DESIGN.md), 110 deg vertical field of view (124 deg
+    horizontal; focal length 42.0 px: an object 1 m ahead at the camera's height is in view
+    out to |y| ~ 1.9 m), 20 Hz, clipping planes at 0.05 m and 20 m (the scenes are under
     10 m across).
 
     Render-only economies (the copy of the model the camera draws, never the simulated one):
@@ -102,7 +106,7 @@ class CameraConfig:
 
     width: int = 160
     height: int = 120
-    fovy: float = 100.0
+    fovy: float = 110.0
     """Vertical field of view, deg."""
     near: float = 0.05
     """Near clipping plane, m."""

@@ -54,6 +54,10 @@ class TrackerConfig:
     """Robust range of the visible points per axis, percent."""
     centre_correction: bool = True
     """Move the visible surface's centroid to the object's centre (module docstring)."""
+    close_range: float = 1.2
+    """A detection whose centroid is nearer the camera than this [m] is *partial* like a
+    cut-off one (:attr:`Detections.partial`): seen from close by, the perspective view of
+    the near faces biases the centroid by up to ~0.25 m (measured on the stack blocks)."""
 
 
 @dataclass(frozen=True)
@@ -68,6 +72,8 @@ class ShapePrior:
 
     volume: float = 0.0
     offset_range: tuple[float, float] = (0.0, 0.0)
+    diameter: float = 0.0
+    """The largest distance between two of the body's points, m (0: unknown)."""
 
     @staticmethod
     def from_object(obj: SceneObject) -> ShapePrior:
@@ -77,10 +83,14 @@ class ShapePrior:
             a, b, c = (float(s) for s in obj.size)
             volume = a * b * c
             largest_shadow = float(np.sqrt((b * c) ** 2 + (a * c) ** 2 + (a * b) ** 2))
-            return ShapePrior(volume, (volume / (2.0 * largest_shadow), 0.5 * max(a, b, c)))
+            return ShapePrior(
+                volume,
+                (volume / (2.0 * largest_shadow), 0.5 * max(a, b, c)),
+                float(np.sqrt(a * a + b * b + c * c)),
+            )
         if obj.shape == "sphere" and len(obj.size) >= 1:
             r = float(obj.size[0])
-            return ShapePrior(4.0 / 3.0 * np.pi * r**3, (2.0 * r / 3.0, 2.0 * r / 3.0))
+            return ShapePrior(4.0 / 3.0 * np.pi * r**3, (2.0 * r / 3.0, 2.0 * r / 3.0), 2.0 * r)
         return ShapePrior()
 
     def offset(self, projected_area: float) -> float:
@@ -102,7 +112,11 @@ class Detections:
 
     ``time`` s; ``seen`` (n,) bool; ``centroids`` (n, 3) m, world (centre-corrected);
     ``extents`` (n, 3) m; ``areas`` (n,) projected area m^2; ``pixels`` (n,) int. Rows of
-    unseen objects are NaN (``pixels`` counts what there was).
+    unseen objects are NaN (``pixels`` counts what there was). ``partial`` (n,) bool: the
+    silhouette touches the image border (part of the object is out of view) or the object
+    is within :attr:`TrackerConfig.close_range`; ``reach`` (n,) m: how far such a centroid may
+    lie from the centre (the visible surface is part of the body: half its
+    :attr:`ShapePrior.diameter`).
     """
 
     time: float
@@ -111,6 +125,8 @@ class Detections:
     extents: np.ndarray
     areas: np.ndarray
     pixels: np.ndarray
+    partial: np.ndarray | None = None
+    reach: np.ndarray | None = None
 
 
 def measure(
@@ -126,11 +142,15 @@ def measure(
     labels = seg[rows, cols].astype(np.intp)
     pixels = np.bincount(labels, minlength=n)[:n]
     seen = pixels >= config.min_pixels
+    h, w = seg.shape
+    border = (rows == 0) | (rows == h - 1) | (cols == 0) | (cols == w - 1)
+    truncated = np.bincount(labels, weights=border, minlength=n)[:n] > 0
+    reach = np.array([0.5 * p.diameter for p in priors], dtype=float)
     centroids = np.full((n, 3), np.nan)
     extents = np.full((n, 3), np.nan)
     areas = np.zeros(n)
     if not seen.any():
-        return Detections(frame.time, seen, centroids, extents, areas, pixels)
+        return Detections(frame.time, seen, centroids, extents, areas, pixels, truncated, reach)
     points = back_project(depth, K, X_WC, rows, cols)
     z = depth[rows, cols].astype(float)
     ray_x = (cols - K[0, 2]) / K[0, 0]
@@ -152,9 +172,14 @@ def measure(
         extents[i] = spread[1] - spread[0]
         if config.centre_correction:
             ray = surface - p_WC
-            surface = surface + priors[i].offset(areas[i]) * ray / np.linalg.norm(ray)
+            # A cut-off silhouette's area says nothing of the depth behind it: the least
+            # offset the shape allows, not V / (2P) of a sliver.
+            offset = priors[i].offset_range[0] if truncated[i] else priors[i].offset(areas[i])
+            surface = surface + offset * ray / np.linalg.norm(ray)
         centroids[i] = surface
-    return Detections(frame.time, seen, centroids, extents, areas, pixels)
+    near = np.linalg.norm(centroids - p_WC, axis=1) < config.close_range  # NaN: False
+    partial = truncated | near
+    return Detections(frame.time, seen, centroids, extents, areas, pixels, partial, reach)
 
 
 def fit_velocity(times: np.ndarray, positions: np.ndarray) -> np.ndarray:
@@ -189,6 +214,20 @@ def initial_tracks(object_ids: Sequence[str]) -> Tracks:
     )
 
 
+def _partial_view_only(old: ObjectTrack, detections: Detections, i: int) -> bool:
+    """Whether object ``i`` of ``detections`` gives no measurement for its track: not seen,
+    or seen only partially (:attr:`Detections.partial`: cut off by the image border, or from
+    close by) within its :attr:`Detections.reach` of the track's latest sample. Such a
+    centroid is biased by up to about that much, so it only tells that the object is about
+    where it was; beyond it, the object has moved and the detection is kept."""
+    if not detections.seen[i]:
+        return True
+    if detections.partial is None or not detections.partial[i] or old.times.size == 0:
+        return False
+    moved = float(np.linalg.norm(detections.centroids[i] - old.centroids[-1]))
+    return moved <= float(detections.reach[i])
+
+
 def update_tracks(
     tracks: Tracks, detections: Detections, config: TrackerConfig | None = None
 ) -> Tracks:
@@ -196,7 +235,8 @@ def update_tracks(
 
     A seen object gets the sample ``(time, centroid)`` appended, samples older than
     ``history`` before it dropped, its extent replaced and its velocity refitted; an unseen
-    one keeps everything but ``seen``. A frame not newer than ``tracks.t`` (or with a NaN
+    one, or one seen only cut off and not moved (:func:`_partial_view_only`), keeps
+    everything but ``seen`` (False). A frame not newer than ``tracks.t`` (or with a NaN
     time) changes nothing.
     """
     config = config or TrackerConfig()
@@ -210,7 +250,7 @@ def update_tracks(
         )
     updated = []
     for i, old in enumerate(tracks.tracks):
-        if not detections.seen[i]:
+        if _partial_view_only(old, detections, i):
             updated.append(
                 ObjectTrack(
                     old.object_id,

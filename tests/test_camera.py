@@ -28,6 +28,7 @@ from pss_drake.camera import (  # noqa: E402
 from pss_drake.mujoco_world import INTEGRATION  # noqa: E402
 from pss_drake.scenarios.base import SceneObject  # noqa: E402
 from pss_drake.systems.perception import RgbdCamera  # noqa: E402
+from pss_drake.tracking import TrackerConfig  # noqa: E402
 
 TRUNK_HEIGHT = 0.3
 BOX_CENTRE = np.array([2.0, 0.2, 0.6])
@@ -94,7 +95,7 @@ def known_state(model, data, trunk_quat=(1.0, 0.0, 0.0, 0.0), box=BOX_CENTRE):
 # -- intrinsics and mount -----------------------------------------------------------------
 def test_default_intrinsics():
     K = CameraConfig().K
-    f = 60.0 / np.tan(np.radians(50.0))
+    f = 60.0 / np.tan(np.radians(55.0))  # 110 deg vertical field of view
     np.testing.assert_allclose(K, [[f, 0, 79.5], [0, f, 59.5], [0, 0, 1]])
     np.testing.assert_allclose(intrinsics(320, 240, 90.0)[0, 0], 120.0)
 
@@ -297,7 +298,8 @@ def test_stack_objects_in_view_from_the_start():
     stack = [i for i, o in enumerate(scene.objects) if o.object_id != "ball"]
     assert len(stack) >= 3
     seen = {o.object_id: int(c) for o, c in zip(scene.objects, counts, strict=True)}
-    assert np.all(counts[stack] >= 20), seen
+    # Enough pixels that the tracker detects each one with room to spare.
+    assert np.all(counts[stack] >= 2 * TrackerConfig().min_pixels), seen
     renderer.close()
 
 

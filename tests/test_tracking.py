@@ -142,9 +142,10 @@ def test_moving_objects_centre_and_velocity(world):
         np.testing.assert_allclose(object_track.times, times)
         assert np.linalg.norm(object_track.centroid - true) < 0.03, object_track.centroid - true
         assert np.linalg.norm(object_track.velocity - velocity) < 0.1, object_track.velocity
-    # The ball's visible extent: about its diameter across the view, less along it.
+    # The ball's visible extent: about its diameter across the view (the robust percentiles
+    # of its ~7 pixels across leave out the rim), less along it.
     ball = tracks.get("ball")
-    assert ball.extent[1] == pytest.approx(2 * BALL_RADIUS, abs=0.05)
+    assert ball.extent[1] == pytest.approx(2 * BALL_RADIUS, abs=0.08)
     assert np.all(ball.extent <= 2 * BALL_RADIUS + 0.02)
 
 
@@ -269,6 +270,62 @@ def test_history_invariants(seen):
         assert np.all(np.diff(a.times) > 0)
         assert a.times[0] >= last_seen - config.history - 1e-9 and a.times[-1] == last_seen
         assert a.centroids.shape == (a.times.shape[0], 3)
+
+
+def test_cut_off_and_close_views_are_partial(world):
+    model, data, renderer = world
+    priors = shape_priors(OBJECTS)
+
+    def box_at(centre, config=None):
+        frame = renderer.render(scene_state(model, data, centre, AWAY), time=0.0, rgb=False)
+        return frame, measure(frame, priors, config)
+
+    # The box far ahead and whole in view; the ball out of view.
+    _, whole = box_at([2.2, 0.0, 0.5])
+    assert whole.seen[BOX] and not whole.partial[BOX] and not whole.seen[BALL]
+    # The box on the image's right edge (1.9 m ahead of the lens): only part of it is drawn.
+    edge = 1.9 * 80.0 / CameraConfig().K[0, 0]
+    frame, cut = box_at([2.2, -edge, 0.5])
+    cols = np.nonzero(frame.segmentation == BOX)[1]
+    assert cols.max() == frame.shape[1] - 1 and cut.seen[BOX] and cut.partial[BOX]
+    # The box close ahead, whole in view: partial only within the close range.
+    _, near = box_at([1.0, 0.0, 0.5])
+    assert near.seen[BOX] and near.partial[BOX]  # ~0.7 m from the lens
+    _, far_enough = box_at([1.0, 0.0, 0.5], TrackerConfig(close_range=0.5))
+    assert not far_enough.partial[BOX]
+    # The reach: the radius of the ball about the centre that holds the whole object.
+    assert whole.reach[BOX] == pytest.approx(np.linalg.norm(BOX_HALF))
+    assert whole.reach[BALL] == pytest.approx(BALL_RADIUS)
+
+
+def _one(t, centroid, partial):
+    return Detections(
+        time=t,
+        seen=np.array([True]),
+        centroids=np.asarray(centroid, dtype=float)[None],
+        extents=np.ones((1, 3)),
+        areas=np.ones(1),
+        pixels=np.array([50]),
+        partial=np.array([partial]),
+        reach=np.array([0.25]),
+    )
+
+
+def test_a_partial_view_moves_a_track_only_beyond_its_reach():
+    tracks = update_tracks(initial_tracks(["a"]), _one(0.0, [1.0, 0.0, 0.2], partial=False))
+    # Seen cut off, within reach of the last sample: no new sample, not seen.
+    after = update_tracks(tracks, _one(0.05, [1.2, 0.0, 0.2], partial=True)).get("a")
+    assert not after.seen and after.times.tolist() == [0.0] and after.last_seen == 0.0
+    np.testing.assert_array_equal(after.centroid, [1.0, 0.0, 0.2])
+    # Beyond reach the object has moved: the sample is kept.
+    moved = update_tracks(tracks, _one(0.05, [1.3, 0.0, 0.2], partial=True)).get("a")
+    assert moved.seen and moved.times.tolist() == [0.0, 0.05]
+    np.testing.assert_array_equal(moved.centroid, [1.3, 0.0, 0.2])
+    # A first detection is kept however it was seen, and a whole view always is.
+    first = update_tracks(initial_tracks(["a"]), _one(0.0, [1.0, 0.0, 0.2], partial=True))
+    assert first.get("a").seen
+    whole = update_tracks(tracks, _one(0.05, [1.01, 0.0, 0.2], partial=False)).get("a")
+    assert whole.seen and whole.times.tolist() == [0.0, 0.05]
 
 
 def test_detections_of_another_inventory_are_rejected():
