@@ -8,6 +8,12 @@ Each object's event becomes one or more *hypotheses* (3-D trajectories over futu
   spaced in ``[a, b]`` (one if ``a == b``); without an interval it never releases within the
   horizon.
 - ``free_fall``: released now (``s = 0``).
+- *released out of view*: an interval that starts now (``a = 0``) or a free fall, on a track
+  whose latest sample is ``A`` s older than ``t_k``, also gets :attr:`MotionConfig.n_release`
+  release times evenly spaced in ``[−A, 0)`` (:attr:`MotionConfig.past_releases`): nothing
+  seen since rules out that the object let go while out of view (or behind a cut-off,
+  unaccepted view), and such a hypothesis is already down, or on its way, at ``s = 0``. An
+  answer that the object is about to fall is then never one that it is still up.
 - after a release: ballistic flight from the current centre with the measured velocity,
   ``p(s) = c₀ + v₀ (s − s_r) − ½ g (s − s_r)² e_z``, until the centre reaches the floor at
   its half height; then at rest where it landed.
@@ -110,6 +116,8 @@ class MotionConfig:
     velocity fitted as a ball bounces off a stack is no guide for seconds)."""
     floor_tolerance: float = 0.05
     """A sphere whose centre is within this of its radius above the floor is on it [m]."""
+    past_releases: bool = True
+    """Releases since the track's latest sample are hypotheses too (module docstring)."""
 
     def __post_init__(self) -> None:
         if not (self.dt > 0.0 and self.horizon >= self.dt):
@@ -164,15 +172,22 @@ def native_future_times(event: ObjectEvent, config: MotionConfig = MotionConfig(
     return mechanism_future_times(config)
 
 
-def release_times(event: ObjectEvent, config: MotionConfig = MotionConfig()) -> np.ndarray:
-    """Release-time hypotheses (n_h,), s after ``t_k``; ``inf`` where it never releases."""
+def release_times(
+    event: ObjectEvent, config: MotionConfig = MotionConfig(), age: float = 0.0
+) -> np.ndarray:
+    """Release-time hypotheses (n_h,), s after ``t_k``; ``inf`` where it never releases.
+    ``age``: how much older than ``t_k`` the track's latest sample is [s]; with
+    :attr:`MotionConfig.past_releases`, a release that may be happening now may also have
+    happened since (module docstring): negative times."""
+    past = np.zeros(0)
+    if config.past_releases and age > 0.0:
+        past = np.linspace(-float(age), 0.0, config.n_release, endpoint=False)
     if event.mechanism == "free_fall":
-        return np.zeros(1)
+        return np.concatenate([past, np.zeros(1)])
     if event.mechanism == "supported" and event.release_interval is not None:
         a, b = (float(x) for x in event.release_interval)
-        if b > a:
-            return np.linspace(a, b, config.n_release)
-        return np.array([a])
+        now = np.linspace(a, b, config.n_release) if b > a else np.array([a])
+        return np.concatenate([past, now]) if a == 0.0 else now
     if event.mechanism in ("supported", "rest"):
         return np.array([np.inf])
     raise ForecastError(f"object {event.object_id}: no motion model for {event.mechanism!r}")
@@ -189,10 +204,11 @@ def ballistic_trajectories(
 ) -> np.ndarray:
     """Supported → free fall → rest, per release time: (n_h, n_t, 3).
 
-    ``center`` (3,) and ``velocity`` (3,) at ``t_k``; ``release`` (n_h,) s (``inf`` = never);
-    ``s`` (n_t,) future times. Before its release a hypothesis stays at ``center``; it then
-    flies ballistically with ``velocity`` until its centre reaches ``rest_height`` (at once if
-    it is already at or below it) and rests there.
+    ``center`` (3,) and ``velocity`` (3,) at ``t_k``; ``release`` (n_h,) s (``inf`` = never;
+    negative: released that long before ``t_k``); ``s`` (n_t,) future times. Before its
+    release a hypothesis stays at ``center``; it then flies ballistically with ``velocity``
+    until its centre reaches ``rest_height`` (at once if it is already at or below it) and
+    rests there.
     """
     center = np.asarray(center, dtype=float)
     velocity = np.asarray(velocity, dtype=float)
@@ -279,6 +295,14 @@ def centre_at(track: ObjectTrack, t_k: float, max_age: float | None = None) -> n
     return centre.copy() if np.all(np.isfinite(centre)) else None
 
 
+def sample_age(track: ObjectTrack, t_k: float) -> float:
+    """How much older than ``t_k`` the track's latest sample at or before it is [s]; 0
+    without one (an object not seen yet starts where it was placed, at rest)."""
+    times = np.asarray(track.times, dtype=float)
+    i = int(np.searchsorted(times, t_k + _SAME_TIME, side="right")) - 1
+    return max(0.0, float(t_k - times[i])) if i >= 0 else 0.0
+
+
 def reference_centre(
     track: ObjectTrack,
     t_k: float,
@@ -318,8 +342,11 @@ def forecast_object(
     t_k: float,
     s: np.ndarray,
     config: MotionConfig = MotionConfig(),
+    age: float = 0.0,
 ) -> ObjectForecast:
-    """One object's :class:`ObjectForecast` at future times ``s`` (n_t,) after ``t_k``."""
+    """One object's :class:`ObjectForecast` at future times ``s`` (n_t,) after ``t_k``;
+    ``age``: how much older than ``t_k`` the measurement behind ``center`` is [s]
+    (:func:`sample_age`, for the releases out of view)."""
     center = np.asarray(center, dtype=float)
     s = np.asarray(s, dtype=float)
     if event.mechanism == DISPLACEMENT:
@@ -328,7 +355,7 @@ def forecast_object(
         trajectories = displacement_trajectory(center, event.displacements, s)
         release = np.full(1, np.nan)
     else:
-        release = release_times(event, config)
+        release = release_times(event, config, age)
         falls = bool(np.any(np.isfinite(release)))
         velocity = np.asarray(velocity, dtype=float)
         if falls and not np.all(np.isfinite(velocity)):
@@ -392,5 +419,7 @@ def forecast(
             )
         half = half_height(obj, np.asarray(track.extent, dtype=float))
         s = native_future_times(event, config) if future_times is None else future_times
-        out.append(forecast_object(event, center, np.asarray(track.velocity), half, t_k, s, config))
+        velocity = np.asarray(track.velocity)
+        age = sample_age(track, t_k)
+        out.append(forecast_object(event, center, velocity, half, t_k, s, config, age))
     return out

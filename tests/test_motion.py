@@ -314,3 +314,30 @@ def test_an_object_not_seen_yet_is_where_the_inventory_placed_it():
     np.testing.assert_allclose(reference_centre(unseen, 1.0, placed), [2.0, 3.0, 0.15])
     bare = SceneObject("ball", "ball", 0.15, shape="sphere", size=(0.15,))
     assert reference_centre(unseen, 1.0, bare) is None
+
+
+def test_a_release_due_now_on_a_stale_track_may_have_happened_out_of_view():
+    stale = Tracks(T_K, (_track("panel", (1.2, 0.0, 2.0), t=T_K - 1.0),))
+
+    def panel(event, config=None):
+        prediction = EventPrediction(T_K, (event,))
+        return forecast(prediction, stale, [PANEL], config or MotionConfig())[0]
+
+    due = panel(ObjectEvent("panel", "loose", "supported", (0.0, 3.0)))
+    r = due.release_times
+    assert r.shape == (34,)
+    np.testing.assert_allclose(r[:17], np.linspace(-1.0, 0.0, 17, endpoint=False))
+    np.testing.assert_allclose(r[17:], np.linspace(0.0, 3.0, 17))
+    # Released a second ago, a hypothesis is on the floor already: the disk starts now.
+    assert due.low[0] and disk_nodes(due.low).all()
+    assert due.trajectories[0, 0, 2] == pytest.approx(HALF)
+    # A fall seen under way, then lost: it may have landed by now.
+    falling = panel(ObjectEvent("panel", "detached", "free_fall"))
+    assert falling.release_times.shape == (18,) and falling.low[0]
+    # Not due before a: the interval alone; nor with the past releases switched off.
+    later = panel(ObjectEvent("panel", "loose", "supported", (0.5, 3.0)))
+    assert later.release_times.shape == (17,) and not later.low[0]
+    off = panel(
+        ObjectEvent("panel", "loose", "supported", (0.0, 3.0)), MotionConfig(past_releases=False)
+    )
+    assert off.release_times.shape == (17,) and not off.low[0]
