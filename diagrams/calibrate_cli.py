@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from pss_drake.calibration_runs import CALIBRATION_SEED
-from pss_drake.conformal import DELTA, N_CAL, load_calibration, save_calibration
+from pss_drake.conformal import DELTA, N_CAL, SIGMA_POOLINGS, load_calibration, save_calibration
 
 from .calibration import (
     calibration_from_runs,
@@ -51,6 +51,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="check this calibration file's coverage instead of calibrating",
     )
+    parser.add_argument(
+        "--class-split",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="sigma per object and event class (still / moving), or per object",
+    )
+    parser.add_argument(
+        "--sigma",
+        choices=SIGMA_POOLINGS,
+        default="row",
+        help="sigma per index-set row over all its times (default), or per index entry (paper)",
+    )
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
 
 
@@ -58,7 +70,7 @@ def _latency_figures(directory: Path, indices) -> dict:
     by_scenario: dict[str, list[float]] = {}
     invalid = answers = failed = 0
     for i in indices:
-        _, meta = load_trajectory(trajectory_path(directory, i))
+        _, _, meta = load_trajectory(trajectory_path(directory, i))
         if meta.get("error"):
             failed += 1
             continue
@@ -98,7 +110,13 @@ def main(args: argparse.Namespace) -> int:
         out = args.calibration
     else:
         calibration = calibration_from_runs(
-            args.dir, n_train=args.n_train, n_cal=args.n_cal, seed0=args.seed, delta=args.delta
+            args.dir,
+            n_train=args.n_train,
+            n_cal=args.n_cal,
+            seed0=args.seed,
+            delta=args.delta,
+            class_split=args.class_split,
+            pooling=args.sigma,
         )
         out = save_calibration(args.out or args.dir / "calibration.json", calibration)
     figures = {

@@ -38,19 +38,29 @@ from pss_drake.calibration_runs import (
     RecordingPredictor,
     object_truth,
     scenario_index_set,
+    trajectory_classes,
     trajectory_errors,
     workspace,
 )
-from pss_drake.conformal import DELTA, CalibrationSet, calibrate_set, coverage_of_scores, scores
+from pss_drake.conformal import (
+    DELTA,
+    CalibrationSet,
+    calibrate_set,
+    coverage_of_scores,
+    scores,
+    split_by_class,
+)
 from pss_drake.predictors.world_model import WorldModelPredictor
 from pss_drake.scenarios import registry
-from pss_drake.scenarios.base import N_POSES, CaseSpec
+from pss_drake.scenarios.base import N_POSES, CaseSpec, placed_inventory
 from pss_drake.scenarios.registry import SCENARIOS
 
 from .episode import build_episode, run_episode
 from .pss import pss_perception
 
 BLOCK = 30
+TRAJECTORY_FORMAT = 2
+"""Layout of a saved trajectory: 2 adds the event class of every answer."""
 """Trajectories per seed: ten cases of each of the three scenarios."""
 CASES_PER_SCENARIO = 10
 
@@ -92,8 +102,9 @@ def trajectory_case(spec: TrajectorySpec) -> CaseSpec:
     return cases[spec.case_number]
 
 
-def run_trajectory(spec: TrajectorySpec) -> tuple[np.ndarray, dict]:
-    """Run one calibration trajectory: its error entries and metadata."""
+def run_trajectory(spec: TrajectorySpec) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Run one calibration trajectory: its error entries (``trajectory_errors``), the event
+    class of each answer (``trajectory_classes``) and metadata."""
     case = trajectory_case(spec)
     recorder: dict = {}
 
@@ -135,7 +146,12 @@ def run_trajectory(spec: TrajectorySpec) -> tuple[np.ndarray, dict]:
     truth = object_truth(ctx.model, objects, times, states)
     index_set = scenario_index_set(case.scenario)
     predictor: RecordingPredictor = recorder["predictor"]
-    errors = trajectory_errors(predictor.records, truth, objects, index_set, region=workspace(case))
+    # Scored with the inventory the episode's occupancy uses (placed centres included).
+    inventory = placed_inventory(ctx.model, objects)
+    errors = trajectory_errors(
+        predictor.records, truth, inventory, index_set, region=workspace(case)
+    )
+    classes = trajectory_classes(predictor.records, inventory, index_set)
     meta = {
         "index": spec.index,
         "seed": spec.seed,
@@ -148,28 +164,42 @@ def run_trajectory(spec: TrajectorySpec) -> tuple[np.ndarray, dict]:
         "invalid": sum(not r.prediction.valid for r in predictor.records),
         "error": None,
     }
-    return errors, meta
+    return errors, classes, meta
 
 
 def trajectory_path(directory: Path, index: int) -> Path:
     return Path(directory) / "trajectories" / f"{index:05d}.npz"
 
 
-def save_trajectory(directory: Path, errors: np.ndarray | None, meta: dict) -> Path:
+def save_trajectory(
+    directory: Path, errors: np.ndarray | None, meta: dict, classes: np.ndarray | None = None
+) -> Path:
+    """Save one trajectory (``errors`` and ``classes`` None for a failed one)."""
     path = trajectory_path(directory, meta["index"])
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".tmp.npz")
     array = np.zeros(0) if errors is None else errors.astype(np.float32)
-    np.savez_compressed(tmp, errors=array, meta=json.dumps(meta))
+    labels = np.zeros(0, dtype=np.int8) if classes is None else classes.astype(np.int8)
+    meta = {**meta, "format": TRAJECTORY_FORMAT}
+    np.savez_compressed(tmp, errors=array, classes=labels, meta=json.dumps(meta))
     tmp.replace(path)
     return path
 
 
-def load_trajectory(path: Path) -> tuple[np.ndarray | None, dict]:
+def load_trajectory(path: Path) -> tuple[np.ndarray | None, np.ndarray | None, dict]:
+    """``(errors, classes, meta)`` of a saved trajectory (arrays None for a failed one).
+    Raises ``ValueError`` for a file of an older format (it has no event classes)."""
     with np.load(path) as f:
         meta = json.loads(str(f["meta"]))
-        errors = None if meta.get("error") else np.asarray(f["errors"], dtype=float)
-    return errors, meta
+        if meta.get("format") != TRAJECTORY_FORMAT:
+            raise ValueError(
+                f"{path} is a calibration trajectory of format {meta.get('format', 1)}, this "
+                f"code reads format {TRAJECTORY_FORMAT} (with event classes); delete the "
+                "trajectory folder and run `pss-drake calibrate` again"
+            )
+        if meta.get("error"):
+            return None, None, meta
+        return np.asarray(f["errors"], dtype=float), np.asarray(f["classes"]), meta
 
 
 def _run_and_save(directory: str, indices: list[int], seed0: int) -> list[dict]:
@@ -177,16 +207,16 @@ def _run_and_save(directory: str, indices: list[int], seed0: int) -> list[dict]:
     for index in indices:
         spec = TrajectorySpec(index, seed0)
         try:
-            errors, meta = run_trajectory(spec)
+            errors, classes, meta = run_trajectory(spec)
         except Exception as error:  # noqa: BLE001 - a failed trajectory is recorded, not dropped
-            errors = None
+            errors = classes = None
             meta = {
                 "index": index,
                 "seed": spec.seed,
                 "scenario": spec.scenario,
                 "error": "".join(traceback.format_exception(error))[-4000:],
             }
-        save_trajectory(Path(directory), errors, meta)
+        save_trajectory(Path(directory), errors, meta, classes)
         metas.append(meta)
     return metas
 
@@ -223,19 +253,25 @@ def generate(
     return metas
 
 
-def _gather(directory: Path, indices: Iterable[int]):
-    """Errors per scenario of the trajectories ``indices`` (a failed one: all +inf)."""
+def _gather(directory: Path, indices: Iterable[int], class_split: bool = True):
+    """Errors per scenario of the trajectories ``indices`` (a failed one: all +inf), on the
+    class-split index set (``split_by_class``) or the plain one."""
     out: dict[str, list[np.ndarray]] = {s: [] for s in SCENARIOS}
     metas = []
     for i in indices:
-        errors, meta = load_trajectory(trajectory_path(directory, i))
-        index_set = scenario_index_set(meta["scenario"])
+        errors, classes, meta = load_trajectory(trajectory_path(directory, i))
         if errors is None:
-            errors = np.full(index_set.shape, np.inf)
+            errors = np.full(scenario_index_set(meta["scenario"]).shape, np.inf)
+            classes = np.zeros(errors.shape[:2], dtype=np.int8)
+        if class_split:
+            errors = split_by_class(errors[None], classes[None])[0]
         out[meta["scenario"]].append(errors)
         metas.append(meta)
     arrays = {
-        s: np.stack(v) if v else np.zeros((0, *scenario_index_set(s).shape)) for s, v in out.items()
+        s: np.stack(v)
+        if v
+        else np.zeros((0, *scenario_index_set(s, class_split=class_split).shape))
+        for s, v in out.items()
     }
     return arrays, metas
 
@@ -247,12 +283,24 @@ def calibration_from_runs(
     n_cal: int,
     seed0: int = CALIBRATION_SEED,
     delta: float = DELTA,
+    class_split: bool = True,
+    pooling: str = "row",
 ) -> CalibrationSet:
     """The calibration set of trajectories ``0 … n_train - 1`` (sigma) and ``n_train …
-    n_train + n_cal - 1`` (scores, q_hat) saved in ``directory``."""
-    train, train_meta = _gather(directory, range(n_train))
-    cal, cal_meta = _gather(directory, range(n_train, n_train + n_cal))
-    index_sets = {s: scenario_index_set(s) for s in SCENARIOS}
+    n_train + n_cal - 1`` (scores, q_hat) saved in ``directory``.
+
+    The normaliser: with ``class_split`` one sigma row per object and event class
+    (:func:`~pss_drake.conformal.event_class`), else per object; ``pooling`` (see
+    :func:`~pss_drake.conformal.sigma_table`) ``"row"`` takes each row's largest training
+    error over all its times, ``"index"`` (the paper) the largest at each entry. The
+    default, split rows pooled, is what the shipped calibration uses: with 30 training
+    trajectories per scenario the largest of 30 errors at one entry is a noisy normaliser,
+    and a later trajectory that errs where the 30 happened not to sets q_hat (on the first
+    150 trajectories of the stream, 60 for sigma and 90 for scores: q_hat 4.1 per entry, 1.2
+    per split row; the paper's per-entry sigma split by class, 16)."""
+    train, train_meta = _gather(directory, range(n_train), class_split)
+    cal, cal_meta = _gather(directory, range(n_train, n_train + n_cal), class_split)
+    index_sets = {s: scenario_index_set(s, class_split=class_split) for s in SCENARIOS}
     failed = sum(m.get("error") is not None for m in (*train_meta, *cal_meta))
     settings = {
         "predictor": "world_model",
@@ -261,11 +309,13 @@ def calibration_from_runs(
         "n_train": n_train,
         "n_cal": n_cal,
         "failed_trajectories": failed,
+        "class_split": class_split,
         "split": "by whole trajectory: the first n_train of the stream train sigma, the next "
         "n_cal give the scores",
-        "command": f"pss-drake calibrate --n-train {n_train} --n-cal {n_cal} --seed {seed0}",
+        "command": f"pss-drake calibrate --n-train {n_train} --n-cal {n_cal} --seed {seed0} "
+        f"--sigma {pooling} " + ("--class-split" if class_split else "--no-class-split"),
     }
-    return calibrate_set(train, cal, index_sets, delta=delta, settings=settings)
+    return calibrate_set(train, cal, index_sets, delta=delta, settings=settings, pooling=pooling)
 
 
 @dataclass(frozen=True)
@@ -278,7 +328,10 @@ def held_out_coverage(
     directory: Path, calibration: CalibrationSet, indices: Iterable[int], confidence=0.95
 ) -> CoverageReport:
     """Empirical joint coverage of held-out trajectories ``indices`` (score ≤ q_hat)."""
-    test, _ = _gather(directory, indices)
+    split = {calibration.part(s).index_set.class_split for s in calibration.parts}
+    if len(split) != 1:
+        raise ValueError("a calibration set with both class-split and plain parts")
+    test, _ = _gather(directory, indices, split.pop())
     per, all_scores = {}, []
     for s, errors in test.items():
         if errors.shape[0] == 0:

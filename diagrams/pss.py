@@ -38,9 +38,10 @@ def pss_perception(
 
     def add(ctx: PerceptionContext) -> ConformalOccupancy:
         builder, objects = ctx.builder, ctx.scene.objects
-        # The predictor is told where each object was placed (it may answer for one it has
-        # not seen yet); the occupancy is built from what was seen only: an answer that
-        # rests on an unseen object is the whole plane, as the calibration scores it.
+        # The predictor and the occupancy are told where each object was placed: an object
+        # not seen yet (a ball behind the dominoes it will strike) is taken to be there, at
+        # rest, and the calibration scores it so. Without it, an object hidden for the
+        # whole episode would make every occupancy the whole plane.
         inventory = placed_inventory(ctx.model, objects)
         camera = None
         if privileged_tracks:
@@ -65,7 +66,7 @@ def pss_perception(
             ),
         )
         occupancy = builder.AddNamedSystem(
-            "conformal_occupancy", ConformalOccupancy(inventory=objects, calibration=calibration)
+            "conformal_occupancy", ConformalOccupancy(inventory=inventory, calibration=calibration)
         )
         if camera is not None:
             builder.Connect(ctx.plant.GetOutputPort("state"), camera.GetInputPort("state"))

@@ -27,8 +27,11 @@ import mujoco
 import numpy as np
 
 from pss_drake.conformal import (
+    EVENT_CLASSES,
     TIME_TOLERANCE,
     IndexSet,
+    class_keys,
+    event_class,
     index_set_config,
     position_errors,
 )
@@ -57,15 +60,19 @@ CALIBRATED_OBJECTS = {
 blocks or slabs); an object a case lacks has nothing to cover, error 0."""
 
 
-def scenario_index_set(scenario: str) -> IndexSet:
+def scenario_index_set(scenario: str, *, class_split: bool = False) -> IndexSet:
     """The index set of a benchmark scenario: its objects and grids
-    (:func:`~pss_drake.conformal.index_set_config`)."""
+    (:func:`~pss_drake.conformal.index_set_config`); with ``class_split``, one row per object
+    and event class (:func:`~pss_drake.conformal.class_keys`)."""
     if scenario not in CALIBRATED_OBJECTS:
         raise ValueError(
             f"no calibrated objects for scenario {scenario!r}; choose from "
             f"{tuple(CALIBRATED_OBJECTS)}"
         )
-    return IndexSet.from_config(index_set_config(scenario), CALIBRATED_OBJECTS[scenario])
+    objects = CALIBRATED_OBJECTS[scenario]
+    return IndexSet.from_config(
+        index_set_config(scenario), class_keys(objects) if class_split else objects
+    )
 
 
 @dataclass(frozen=True, eq=False)
@@ -226,3 +233,32 @@ def trajectory_errors(
         errors[rows, o] = 0.0 if whole_plane else e
         errors[:, o][:, ~present] = np.nan
     return errors
+
+
+def trajectory_classes(
+    records: Sequence[PredictionRecord], inventory: Sequence[SceneObject], index_set: IndexSet
+) -> np.ndarray:
+    """The event class of every answer at the index set's observation times, ``(n_obj,
+    n_obs)`` indices into :data:`~pss_drake.conformal.EVENT_CLASSES`
+    (:func:`~pss_drake.conformal.event_class`), laid out as :func:`trajectory_errors`. An
+    object without an answer at ``t_k`` (no record, an invalid answer, an object the case
+    lacks) is filed as still: its entries are then +inf (no answer) or 0 (whole plane,
+    absent), so its row changes no sigma it should not, and a missing answer still scores +inf.
+    """
+    n_obj, n_obs, _ = index_set.shape
+    classes = np.zeros((n_obj, n_obs), dtype=np.int8)
+    rows = {i: k for k, i in enumerate(index_set.object_ids)}
+    by_time = {round(r.t_k, 6): r for r in records}
+    moving = EVENT_CLASSES.index("moving")
+    for o, t_k in enumerate(index_set.observation_times):
+        record = by_time.get(round(float(t_k), 6))
+        if record is None or not record.prediction.valid:
+            continue
+        for obj in inventory:
+            try:
+                event = record.prediction.event(obj.object_id)
+            except KeyError:
+                continue
+            if event_class(event) == "moving":
+                classes[rows[obj.object_id], o] = moving
+    return classes

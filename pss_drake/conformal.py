@@ -10,8 +10,15 @@ dominoes). A guarantee at observation times that never occur buys nothing and co
 predictor calls per calibration trajectory.
 
 Errors are organised as ``errors[c, j, o, f]`` (trajectory c; object j, observation time o,
-future time f, in index-set order), see :func:`position_errors` for what one entry is; NaN
-or inf marks a missing or failed prediction; entries past the horizon are ignored.
+future time f, in index-set order), see :func:`position_errors` for what one entry is; +inf
+marks a missing or failed prediction, NaN an entry this trajectory has no claim on (past its
+horizon, or, in a class-split set, an answer of the other class); entries past the horizon
+are ignored.
+
+The paper's sigma depends on the index only. pss-drake's may also depend on what the answer
+says of the object, still or moving (:func:`event_class`): the object ids of a class-split
+index set are keys ``object@class`` (:func:`class_keys`, :func:`split_by_class`), and the
+occupancy looks sigma up under the class of the answer it draws.
 
 - ``sigma_j(s; t_k)``: the normaliser, the largest training error at that index (finite
   errors only), floored at :data:`SIGMA_FLOOR` (:func:`sigma_table`); past the horizon,
@@ -48,7 +55,7 @@ import numpy as np
 from scipy import stats
 
 from pss_drake import __version__
-from pss_drake.events import DISPLACEMENT_DT, EventPrediction, Tracks
+from pss_drake.events import DISPLACEMENT, DISPLACEMENT_DT, EventPrediction, ObjectEvent, Tracks
 from pss_drake.motion import (
     TIME_DECIMALS,
     ForecastError,
@@ -85,6 +92,15 @@ SHIPPED_CALIBRATION = "calibration.json"
 """The calibration the ``pss`` method uses, package data of :mod:`pss_drake.models`, made by
 ``pss-drake calibrate --out models/calibration.json``."""
 """+∞ in a calibration file (JSON has no infinity)."""
+EVENT_CLASSES = ("still", "moving")
+"""What an answer says of an object (:func:`event_class`); a class-split index set keeps one
+sigma row per object and class (:func:`class_key`)."""
+STILL_DISTANCE = 0.05
+"""A displacement forecast that keeps the object within this of where it is says "still" [m]."""
+CLASS_SEPARATOR = "@"
+SIGMA_POOLINGS = ("index", "row")
+"""How sigma pools training errors (:func:`sigma_table`): per index entry (the paper), or per
+row of the index set (object, or object and event class) over all its times."""
 
 
 class CalibrationError(ValueError):
@@ -185,6 +201,11 @@ class IndexSet:
                     f"entry (the first is at {obs[0] + fut[0]} s)"
                 )
             object.__setattr__(self, "horizon", horizon)
+        split = [CLASS_SEPARATOR in i for i in ids]
+        if any(split) and not all(split):
+            raise CalibrationError(
+                f"IndexSet.object_ids mixes object@class keys and plain objects: {ids}"
+            )
         for a in (obs, fut):
             a.setflags(write=False)
         object.__setattr__(self, "object_ids", ids)
@@ -211,6 +232,12 @@ class IndexSet:
     @property
     def shape(self) -> tuple[int, int, int]:
         return (len(self.object_ids), self.observation_times.size, self.future_times.size)
+
+    @property
+    def class_split(self) -> bool:
+        """Whether the rows are per object and event class (keys ``object@class``,
+        :func:`class_keys`) rather than per object."""
+        return all(CLASS_SEPARATOR in i for i in self.object_ids)
 
     @property
     def size(self) -> int:
@@ -276,6 +303,71 @@ def sigma_lookup(
     return np.where(s > fut[-1] + TIME_TOLERANCE, row.max(), out)
 
 
+# ----------------------------------------------------------------------------- classes
+
+
+def event_class(event: ObjectEvent) -> str:
+    """What the answer says of the object: ``"moving"`` or ``"still"``.
+
+    Still: at rest, supported with no release (secure), or a displacement forecast that keeps
+    it within :data:`STILL_DISTANCE` in the plane. Moving: a release interval, a free fall, or
+    a displacement forecast beyond that.
+
+    sigma may depend on this (one row per object and class, :func:`class_key`): the class is
+    a fixed function of the answer alone, so the score stays a fixed function of (answer,
+    truth) and split conformal's guarantee holds unchanged (normalised conformal prediction
+    with an input-dependent normaliser). It keeps the large errors of objects predicted to
+    move from widening the disks of objects predicted to stay.
+    """
+    if event.mechanism == DISPLACEMENT:
+        rows = np.asarray(event.displacements, dtype=float)
+        moved = float(np.max(np.linalg.norm(rows[:, 1:3], axis=1))) if rows.size else 0.0
+        return "moving" if moved > STILL_DISTANCE else "still"
+    if event.mechanism == "rest":
+        return "still"
+    if event.mechanism == "supported" and event.release_interval is None:
+        return "still"
+    return "moving"
+
+
+def class_key(object_id: str, event_class: str) -> str:
+    """The index-set object key of ``object_id`` in ``event_class`` (``"ball@moving"``)."""
+    if event_class not in EVENT_CLASSES:
+        raise CalibrationError(f"unknown event class {event_class!r}; choose from {EVENT_CLASSES}")
+    return f"{object_id}{CLASS_SEPARATOR}{event_class}"
+
+
+def class_keys(object_ids: Sequence[str]) -> tuple[str, ...]:
+    """Every :func:`class_key` of ``object_ids``, object by object, classes in
+    :data:`EVENT_CLASSES` order."""
+    return tuple(class_key(i, c) for i in object_ids for c in EVENT_CLASSES)
+
+
+def split_by_class(errors: np.ndarray, classes: np.ndarray) -> np.ndarray:
+    """Error entries of a class-split index set (:func:`class_keys` order).
+
+    ``errors`` (N, n_obj, n_obs, n_fut) [m] and ``classes`` (N, n_obj, n_obs), the index into
+    :data:`EVENT_CLASSES` of each answer's class (:func:`event_class`). Entry
+    ``(c, j·n_cls + k, o, f)`` is the error where answer (c, j, o) had class k, and NaN (no
+    claim: the answer was of the other class) elsewhere.
+    """
+    errors = np.asarray(errors, dtype=float)
+    classes = np.asarray(classes)
+    if errors.ndim != 4 or classes.shape != errors.shape[:3]:
+        raise CalibrationError(
+            f"errors (N, n_obj, n_obs, n_fut) and classes (N, n_obj, n_obs) do not fit: "
+            f"{errors.shape}, {classes.shape}"
+        )
+    n, n_obj, n_obs, n_fut = errors.shape
+    n_cls = len(EVENT_CLASSES)
+    if classes.size and (classes.min() < 0 or classes.max() >= n_cls):
+        raise CalibrationError(f"classes must index EVENT_CLASSES (0 … {n_cls - 1})")
+    out = np.full((n, n_obj, n_cls, n_obs, n_fut), np.nan)
+    for k in range(n_cls):
+        out[:, :, k] = np.where((classes == k)[..., None], errors, np.nan)
+    return out.reshape(n, n_obj * n_cls, n_obs, n_fut)
+
+
 # ----------------------------------------------------------------------------- scores
 
 
@@ -323,8 +415,15 @@ def _in_set(mask: np.ndarray | None, shape: tuple[int, ...]) -> np.ndarray:
     return np.broadcast_to(mask[None], shape)
 
 
-def sigma_table(train_errors: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+def sigma_table(
+    train_errors: np.ndarray, mask: np.ndarray | None = None, pooling: str = "index"
+) -> np.ndarray:
     """sigma per index: the largest finite training error, floored at :data:`SIGMA_FLOOR`.
+
+    ``pooling`` (:data:`SIGMA_POOLINGS`): ``"index"`` (the paper) takes the largest at each
+    index entry; ``"row"`` the largest over all entries of the entry's row (an object, or an
+    object and event class), the same for all its observation and future times (a row
+    without any finite training entry gets the largest of the other rows).
 
     ``train_errors`` (N_train, *index_shape) [m]. Non-finite entries (missing predictions) are
     left out. ``mask`` (:attr:`IndexSet.mask`) marks the (t_k, s) in the set; an entry outside
@@ -333,6 +432,8 @@ def sigma_table(train_errors: np.ndarray, mask: np.ndarray | None = None) -> np.
     object), a conservative extension. Raises :class:`CalibrationError` if an index has no
     finite training error and there is no mask, or an object has none anywhere in the set.
     """
+    if pooling not in SIGMA_POOLINGS:
+        raise CalibrationError(f"unknown sigma pooling {pooling!r}; choose from {SIGMA_POOLINGS}")
     errors = np.asarray(train_errors, dtype=float)
     if errors.ndim < 2 or errors.shape[0] == 0:
         raise CalibrationError(
@@ -348,6 +449,21 @@ def sigma_table(train_errors: np.ndarray, mask: np.ndarray | None = None) -> np.
             f"{n_bad} index entries have no finite training error (every training trajectory "
             "missed them); add training trajectories or shrink the index set"
         )
+    if pooling == "row":
+        inside_row = inside if inside is not None else np.ones(errors.shape[1:], dtype=bool)
+        rows = np.where(finite & inside_row[None], errors, -np.inf)
+        largest = rows.reshape(errors.shape[0], errors.shape[1], -1).max(axis=(0, 2))
+        if not np.any(np.isfinite(largest)):
+            raise CalibrationError(
+                "no index-set row has a finite training error; add training trajectories"
+            )
+        # A row no training trajectory has an entry of (an object never predicted to move):
+        # the largest sigma of any row, a conservative extension.
+        largest = np.where(np.isfinite(largest), largest, largest[np.isfinite(largest)].max())
+        shape = (errors.shape[1],) + (1,) * (errors.ndim - 2)
+        return np.broadcast_to(
+            np.maximum(largest, SIGMA_FLOOR).reshape(shape), errors.shape[1:]
+        ).copy()
     sigma = np.maximum(np.where(finite, errors, -np.inf).max(axis=0), SIGMA_FLOOR)
     if inside is None:
         return sigma
@@ -366,13 +482,14 @@ def sigma_table(train_errors: np.ndarray, mask: np.ndarray | None = None) -> np.
 def scores(cal_errors: np.ndarray, sigma: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
     """``R_c = max over the index set of error / sigma`` (N,); +∞ where any entry is missing.
 
-    ``cal_errors`` (N, *sigma.shape) [m], ``sigma`` (*index_shape) [m]; ``mask``
-    (:attr:`IndexSet.mask`): entries outside the set are ignored.
+    ``cal_errors`` (N, *sigma.shape) [m], +inf for a missing prediction, NaN for no entry;
+    ``sigma`` (*index_shape) [m]; ``mask`` (:attr:`IndexSet.mask`): entries outside the set
+    are ignored.
     """
     sigma = np.asarray(sigma, dtype=float)
     inside = _in_set(mask, sigma.shape)
     errors = _as_index_array(cal_errors, sigma.shape, "cal_errors")
-    ratio = np.where(np.isfinite(errors), errors / sigma, np.inf)
+    ratio = np.where(np.isnan(errors), 0.0, np.where(np.isinf(errors), np.inf, errors / sigma))
     ratio = np.where(inside[None], ratio, 0.0)
     return ratio.reshape(errors.shape[0], -1).max(axis=1, initial=0.0)
 
@@ -500,12 +617,23 @@ class Calibration:
     def n_cal(self) -> int:
         return self.scores.size
 
-    def rho(self, object_id: str, t_k: float, s: np.ndarray) -> np.ndarray:
+    def rho(
+        self, object_id: str, t_k: float, s: np.ndarray, event_class: str | None = None
+    ) -> np.ndarray:
         """Conformal radius ``ρ = q_hat·sigma`` (n_t,) [m] at future times ``s`` after ``t_k``
-        (lookup as :func:`sigma_lookup`; raises :class:`CalibrationError` where none exists)."""
+        (lookup as :func:`sigma_lookup`; raises :class:`CalibrationError` where none exists).
+        A class-split calibration (:attr:`IndexSet.class_split`) needs the answer's
+        ``event_class`` (:func:`event_class`); one that is not split ignores it."""
         if not math.isfinite(self.q_hat):
             raise CalibrationError("q_hat is +inf: no finite radius is calibrated")
-        return self.q_hat * sigma_lookup(self.index_set, self.sigma, object_id, t_k, s)
+        key = object_id
+        if self.index_set.class_split:
+            if event_class is None:
+                raise CalibrationError(
+                    "this calibration's sigma depends on the answer's event class; pass it"
+                )
+            key = class_key(object_id, event_class)
+        return self.q_hat * sigma_lookup(self.index_set, self.sigma, key, t_k, s)
 
 
 def calibrate(
@@ -605,9 +733,11 @@ def calibrate_set(
     *,
     delta: float = DELTA,
     settings: Mapping[str, Any] | None = None,
+    pooling: str = "index",
 ) -> CalibrationSet:
-    """sigma per part from its training errors, the scores of each part's calibration
-    trajectories on its own index set, and one q_hat of all the scores.
+    """sigma per part from its training errors (:func:`sigma_table` with ``pooling``), the
+    scores of each part's calibration trajectories on its own index set, and one q_hat of
+    all the scores.
 
     ``train_errors[name]`` (N_train_k, *index_sets[name].shape), ``cal_errors[name]``
     (N_cal_k, …) [m]; a part may have no calibration trajectories (an empty array)."""
@@ -616,7 +746,7 @@ def calibrate_set(
         if name not in train_errors or name not in cal_errors:
             raise CalibrationError(f"part {name!r} has no training or calibration errors")
         train = _as_index_array(train_errors[name], index_set.shape, f"train_errors[{name!r}]")
-        sigma[name] = sigma_table(train, index_set.mask)
+        sigma[name] = sigma_table(train, index_set.mask, pooling)
         cal = np.asarray(cal_errors[name], dtype=float).reshape(-1, *index_set.shape)
         r[name] = scores(cal, sigma[name], index_set.mask)
         n_train[name] = train.shape[0]
@@ -628,7 +758,7 @@ def calibrate_set(
         q_hat=q_hat(joint, delta),
         delta=delta,
         n_train=n_train,
-        settings=dict(settings or {}),
+        settings={"sigma_pooling": pooling, **dict(settings or {})},
         created=_creation_info(),
     )
 
@@ -850,7 +980,9 @@ def predicted_occupancy(
         forecasts = forecast(prediction, tracks, inventory, config, future_times=s)
         rho = np.zeros((len(ids), s.size))
         if calibration is not None:
-            rho = np.stack([calibration.rho(j, t_k, s) for j in ids])
+            rho = np.stack(
+                [calibration.rho(j, t_k, s, event_class(prediction.event(j))) for j in ids]
+            )
     except (ForecastError, CalibrationError):
         return whole_plane(t_k, ids)
     r_j = np.array([o.radius for o in inventory], dtype=float)

@@ -16,6 +16,7 @@ from pss_drake.calibration_runs import (
     RecordingPredictor,
     object_truth,
     scenario_index_set,
+    trajectory_classes,
     trajectory_errors,
 )
 from pss_drake.conformal import IndexSet, load_calibration
@@ -145,6 +146,25 @@ def test_error_entries_follow_the_occupancy():
     np.testing.assert_array_equal(high[:, :2], 0.0)
 
 
+def test_answer_classes_follow_the_index_set():
+    index = IndexSet(("ball", "box", "absent"), np.array([1.0, 2.0, 3.0]), KNOTS, horizon=4.0)
+    centres = {"ball": (0.0, 0.0, 0.15), "box": (5.0, 0.0, 0.2)}
+    records = [
+        _record(
+            1.0,
+            [
+                ObjectEvent("ball", "uncertain", "displacement", None, _rows(0.1)),
+                ObjectEvent("box", "uncertain", "displacement", None, _rows(0.0)),
+            ],
+            centres,
+        ),
+        PredictionRecord(2.0, EventPrediction.invalid(2.0, "garbled"), Tracks(2.0), 0.0),
+    ]
+    classes = trajectory_classes(records, [BALL, BOX], index)
+    # The ball is moving at 1 s; everything else (still, invalid, no answer, absent) is 0.
+    np.testing.assert_array_equal(classes, [[1, 0, 0], [0, 0, 0], [0, 0, 0]])
+
+
 def test_a_low_object_the_answer_keeps_up_is_uncoverable():
     panel = SceneObject("panel", "panel", 0.62, shape="box", size=(1.16, 0.46, 0.076))
     index = IndexSet(("panel",), np.array([1.0]), np.array([0.5, 1.0]), horizon=2.0)
@@ -192,6 +212,8 @@ def test_calibrate_command_end_to_end(tmp_path, capsys):
         coverage=False,
         n_test=0,
         calibration=None,
+        class_split=False,
+        sigma="index",
         json=True,
     )
     assert calibrate_cli.main(args) == 0
@@ -202,8 +224,9 @@ def test_calibrate_command_end_to_end(tmp_path, capsys):
     assert cal.q_hat == math.inf  # three scores cannot give a 95 % quantile
     assert figures["n_cal"] == 3 and set(figures["latency"]) == {"ceiling", "stack", "dominoes"}
     assert figures["latency"]["stack"]["median_ms"] > 0
-    errors, meta = load_trajectory(trajectory_path(args.dir, 0))
+    errors, classes, meta = load_trajectory(trajectory_path(args.dir, 0))
     assert meta["scenario"] == "ceiling" and errors.shape == scenario_index_set("ceiling").shape
+    assert classes.shape == errors.shape[:2] and set(np.unique(classes)) <= {0, 1}
     assert meta["seed"] == CALIBRATION_SEED and meta["episode"]["sim_time"] >= 20.0
     # An answer every second from 1 s to the horizon (the index set uses 1 ... 19 s).
     assert len(meta["latencies"]) == 20
@@ -216,3 +239,17 @@ def test_calibrate_command_end_to_end(tmp_path, capsys):
     broken = calibration_from_runs(args.dir, n_train=3, n_cal=3)
     assert np.isinf(broken.scores["dominoes"]).all()
     assert broken.settings["failed_trajectories"] == 1
+    assert broken.settings["sigma_pooling"] == "row" and broken.settings["class_split"]
+    assert broken.part("stack").index_set.object_ids[:2] == ("block0@still", "block0@moving")
+    # The paper's normaliser: per object, per index entry.
+    paper = calibration_from_runs(args.dir, n_train=3, n_cal=3, class_split=False, pooling="index")
+    assert paper.part("stack").index_set.object_ids[0] == "block0"
+    assert paper.settings["sigma_pooling"] == "index"
+    assert "--sigma index --no-class-split" in paper.settings["command"]
+    # A trajectory file of the earlier format (no event classes) is refused, not misread.
+    old = trajectory_path(args.dir, 0)
+    with np.load(old) as f:
+        meta = {k: v for k, v in json.loads(str(f["meta"])).items() if k != "format"}
+        np.savez_compressed(old, errors=f["errors"], meta=json.dumps(meta))
+    with pytest.raises(ValueError, match="format 1"):
+        load_trajectory(old)

@@ -23,8 +23,10 @@ from pss_drake.conformal import (
     calibrate,
     calibrate_set,
     calibration_to_dict,
+    class_keys,
     clopper_pearson,
     empirical_coverage,
+    event_class,
     index_set_config,
     load_calibration,
     position_errors,
@@ -34,6 +36,7 @@ from pss_drake.conformal import (
     scores,
     sigma_lookup,
     sigma_table,
+    split_by_class,
 )
 from pss_drake.events import EventPrediction, ObjectEvent, ObjectTrack, Tracks
 from pss_drake.motion import MotionConfig, disk_nodes, forecast
@@ -161,14 +164,14 @@ def test_scores_are_the_max_normalised_error(seed):
     rng = np.random.default_rng(seed)
     sigma = rng.uniform(0.01, 1.0, size=(2, 3, 4))
     errors = rng.uniform(0.0, 1.0, size=(6, 2, 3, 4))
-    errors[1, 0, 2, 3] = np.nan
-    errors[4, 1, 0, 0] = np.inf
+    errors[1, 0, 2, 3] = np.nan  # no entry there
+    errors[4, 1, 0, 0] = np.inf  # a missing prediction
     r = scores(errors, sigma)
     for c in range(6):
         e = errors[c]
-        expected = np.inf if not np.all(np.isfinite(e)) else np.max(e / sigma)
+        expected = np.inf if np.any(np.isinf(e)) else np.nanmax(e / sigma)
         assert r[c] == expected
-    assert r[1] == r[4] == np.inf
+    assert r[4] == np.inf and np.isfinite(r[1])
     with pytest.raises(CalibrationError, match="shape"):
         scores(errors[:, :, :2], sigma)
 
@@ -295,7 +298,7 @@ def test_calibrate_and_file_round_trip(tmp_path):
     index = IndexSet(("panel",), np.array([1.0, 1.05]), np.array([0.1, 0.2, 0.3]))
     train = _rayleigh(rng, np.full(index.shape, 0.1), 50)
     cal_errors = _rayleigh(rng, np.full(index.shape, 0.1), 40)
-    cal_errors[5, 0, 1, 2] = np.nan  # a missing prediction scores +inf
+    cal_errors[5, 0, 1, 2] = np.inf  # a missing prediction scores +inf
     cal = calibrate(train, cal_errors, index, delta=0.1, settings={"scenario": "ceiling"})
     assert cal.n_train == 50 and cal.n_cal == 40 and cal.scores[5] == np.inf
     assert cal.q_hat == q_hat(scores(cal_errors, sigma_table(train)), 0.1)
@@ -529,3 +532,79 @@ def test_system_unconnected_or_invalid_is_the_whole_plane():
     assert port.Eval(_fixed(system, tracks=None)).is_whole_plane
     invalid = EventPrediction.invalid(T_K, "timeout")
     assert port.Eval(_fixed(system, prediction=invalid)).is_whole_plane
+
+
+# ----------------------------------------------------------------------------- event classes
+
+
+def test_event_class_of_each_kind_of_answer():
+    still_rows = ROWS.copy()
+    still_rows[:, 1:3] = 0.01
+    assert event_class(BALL_EVENT) == "moving"
+    still = ObjectEvent("ball", "uncertain", "displacement", None, still_rows)
+    assert event_class(still) == "still"
+    assert event_class(PANEL_EVENT) == "moving"  # a release interval
+    assert event_class(ObjectEvent("panel", "secure", "supported", None)) == "still"
+    assert event_class(ObjectEvent("panel", "grounded", "rest", None)) == "still"
+    assert event_class(ObjectEvent("panel", "detached", "free_fall", None)) == "moving"
+
+
+def test_split_by_class_files_each_entry_under_its_answer_class():
+    rng = np.random.default_rng(0)
+    errors = rng.uniform(0.0, 1.0, size=(4, 2, 3, 5))
+    errors[1, 0, 2, 0] = np.inf
+    classes = rng.integers(0, 2, size=(4, 2, 3))
+    split = split_by_class(errors, classes)
+    assert split.shape == (4, 4, 3, 5)
+    for c, j, o in np.ndindex(4, 2, 3):
+        k = classes[c, j, o]
+        np.testing.assert_array_equal(split[c, 2 * j + k, o], errors[c, j, o])
+        assert np.isnan(split[c, 2 * j + 1 - k, o]).all()
+    # The max score over the split set is the same with a sigma that does not depend on the
+    # class, and an entry of the other class is no entry at all.
+    sigma = rng.uniform(0.1, 1.0, size=(2, 3, 5))
+    np.testing.assert_array_equal(scores(split, np.repeat(sigma, 2, axis=0)), scores(errors, sigma))
+    with pytest.raises(CalibrationError, match="EVENT_CLASSES"):
+        split_by_class(errors, classes + 1)
+
+
+def test_a_class_split_calibration_looks_sigma_up_under_the_answer_class():
+    keys = class_keys(("panel", "ball"))
+    assert keys == ("panel@still", "panel@moving", "ball@still", "ball@moving")
+    cal = _calibration(object_ids=keys)
+    assert cal.index_set.class_split and not _calibration().index_set.class_split
+    s = np.array([0.5])
+    np.testing.assert_allclose(cal.rho("ball", T_K, s, "moving"), 2.0 * cal.sigma[3, 1, 1])
+    np.testing.assert_allclose(cal.rho("ball", T_K, s, "still"), 2.0 * cal.sigma[2, 1, 1])
+    with pytest.raises(CalibrationError, match="event class"):
+        cal.rho("ball", T_K, s)
+    # The occupancy draws the ball (moving) and the panel (a release: moving) so.
+    occ = predicted_occupancy(PREDICTION, TRACKS, [PANEL, BALL], cal)
+    at = np.isclose(occ.times - T_K, 0.5)
+    radius = (
+        BALL.radius
+        + forecast(PREDICTION, TRACKS, [BALL], future_times=occ.times - T_K)[0].spread[at]
+    )
+    np.testing.assert_allclose(occ.radii[1, at], radius + 2.0 * cal.sigma[3, 1, 1])
+    with pytest.raises(CalibrationError, match="mixes"):
+        IndexSet(("panel@still", "ball"), np.array([1.0]), np.array([0.5]))
+
+
+def test_row_pooled_sigma_is_each_rows_largest_training_error():
+    rng = np.random.default_rng(5)
+    train = rng.uniform(0.0, 1.0, size=(6, 3, 4, 5))
+    train[2, 0, 1, 1] = np.inf  # a missing prediction is no training error
+    train[:, 2] = np.nan  # a row no training trajectory has an entry of
+    mask = np.ones((4, 5), dtype=bool)
+    mask[3, 4] = False
+    train[0, 1, 3, 4] = 50.0  # outside the set: ignored
+    sigma = sigma_table(train, mask, pooling="row")
+    assert sigma.shape == (3, 4, 5)
+    for j in range(2):
+        inside = np.where(np.isfinite(train[:, j]) & mask[None], train[:, j], -np.inf)
+        np.testing.assert_allclose(sigma[j], max(inside.max(), SIGMA_FLOOR))
+    np.testing.assert_allclose(sigma[2], sigma[:2].max())  # the conservative extension
+    with pytest.raises(CalibrationError, match="pooling"):
+        sigma_table(train, mask, pooling="entry")
+    with pytest.raises(CalibrationError, match="no index-set row"):
+        sigma_table(np.full((2, 1, 1, 1), np.nan), np.ones((1, 1), bool), pooling="row")
