@@ -25,6 +25,15 @@ a partly occluded or cut-off object (P too small) is not pushed too far.
 the Context: the :class:`~pss_drake.events.Tracks` value *is* the tracker's state) and fits
 the velocity by least squares over the last :attr:`TrackerConfig.velocity_window`. A missed
 detection is not an absent object: the object keeps its last track, with ``seen`` False.
+
+*Partial views.* A silhouette cut off by the image border, or an object nearer the camera
+than :attr:`TrackerConfig.close_range`, gives a biased centroid (the visible part's centre,
+and a projected area that no longer measures the object), yet a centroid that lies inside the
+body. Such a detection moves a track only when it lies beyond the object's circumradius
+(:attr:`Detections.reach`) from the latest sample, i.e. when the object has surely moved;
+otherwise it is treated like a miss. Without this, the last biased view of a block passed at
+1 m, or of a panel lying at the bottom of the image, stayed the object's belief for the rest
+of the episode (0.2-0.6 m off in calibration pilots).
 """
 
 from __future__ import annotations

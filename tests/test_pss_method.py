@@ -38,8 +38,10 @@ def test_shipped_calibration_is_a_full_calibration_of_every_scenario():
     assert np.isfinite(cal.q_hat), "the shipped calibration must give finite margins"
     assert cal.settings["predictor"] == "world_model"
     assert cal.settings["first_seed"] >= 100
+    # The shipped normaliser: sigma per object and event class, pooled over its times.
+    assert cal.settings["class_split"] and cal.settings["sigma_pooling"] == "row"
     for s in SCENARIOS:
-        assert cal.index_sets[s].object_ids == scenario_index_set(s).object_ids
+        assert cal.index_sets[s].object_ids == scenario_index_set(s, class_split=True).object_ids
         assert np.all(cal.sigma[s] >= 1e-3)
 
 
