@@ -13,9 +13,9 @@ the stream is a draw from the benchmark's case distribution (a third per scenari
 benign). The first ``n_train`` trajectories give sigma, the next ``n_cal`` the scores and
 q_hat, the rest are held out for coverage: the split is by whole trajectory.
 
-Each trajectory is saved as ``DIR/trajectories/NNNNN.npz`` (errors and a JSON metadata
-string); a rerun reuses them. A trajectory whose episode raised is saved with its traceback
-and scores +inf (it is never silently dropped).
+Each trajectory is saved as ``DIR/trajectories/NNNNN.npz`` (errors, the event class of each
+answer and a JSON metadata string); a rerun reuses them. A trajectory whose episode raised is
+saved with its traceback and scores +inf (it is never silently dropped).
 """
 
 from __future__ import annotations
@@ -59,9 +59,9 @@ from .episode import build_episode, run_episode
 from .pss import pss_perception
 
 BLOCK = 30
+"""Trajectories per seed: ten cases of each of the three scenarios."""
 TRAJECTORY_FORMAT = 2
 """Layout of a saved trajectory: 2 adds the event class of every answer."""
-"""Trajectories per seed: ten cases of each of the three scenarios."""
 CASES_PER_SCENARIO = 10
 
 

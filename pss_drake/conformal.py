@@ -23,6 +23,9 @@ occupancy looks sigma up under the class of the answer it draws.
 - ``sigma_j(s; t_k)``: the normaliser, the largest training error at that index (finite
   errors only), floored at :data:`SIGMA_FLOOR` (:func:`sigma_table`); past the horizon,
   the largest of the same object and future time (only looked up after an episode's end).
+  With ``pooling="row"`` (what ``pss-drake calibrate`` ships) the largest over all entries
+  of the row instead: the largest of 30 training errors at one entry is a noisy normaliser,
+  and a later trajectory that errs where those 30 happened not to sets q_hat.
 - ``R_c = max ‖p − p̂‖ / sigma`` over the index set, +∞ if any entry is missing
   (:func:`scores`).
 - ``q_hat``: the ⌈(N+1)(1−δ)⌉-th smallest of ``{R_1 … R_N, +∞}`` (:func:`q_hat`); with
@@ -88,10 +91,10 @@ CALIBRATION_SCHEMA = "pss-drake-calibration"
 CALIBRATION_VERSION = 2
 """The version of the calibration file layout this code reads and writes."""
 _INF = "inf"
+"""+∞ in a calibration file (JSON has no infinity)."""
 SHIPPED_CALIBRATION = "calibration.json"
 """The calibration the ``pss`` method uses, package data of :mod:`pss_drake.models`, made by
 ``pss-drake calibrate --out models/calibration.json``."""
-"""+∞ in a calibration file (JSON has no infinity)."""
 EVENT_CLASSES = ("still", "moving")
 """What an answer says of an object (:func:`event_class`); a class-split index set keeps one
 sigma row per object and class (:func:`class_key`)."""

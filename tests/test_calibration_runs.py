@@ -111,12 +111,14 @@ def test_object_truth_reads_body_centres_and_lowest_points():
     assert truth.index(np.array([0.1, 0.05, 0.1 + 1e-9])).tolist() == [1, -1, 1]
 
 
-def test_error_entries_follow_the_occupancy():
-    index = IndexSet(("ball", "box", "absent"), np.array([1.0, 2.0, 3.0]), KNOTS, horizon=4.0)
-    inventory = [BALL, BOX]
+INDEX = IndexSet(("ball", "box", "absent"), np.array([1.0, 2.0, 3.0]), KNOTS, horizon=4.0)
+
+
+def _ball_and_box_records():
+    """t_k = 1: the ball moves 0.1 m per 0.5 s, the box stays; t_k = 2: invalid (the whole
+    plane); t_k = 3: no answer at all."""
     centres = {"ball": (0.0, 0.0, 0.15), "box": (5.0, 0.0, 0.2)}
-    records = [
-        # t_k = 1: the ball moves 0.1 m per 0.5 s, the box stays.
+    return [
         _record(
             1.0,
             [
@@ -125,10 +127,14 @@ def test_error_entries_follow_the_occupancy():
             ],
             centres,
         ),
-        # t_k = 2: invalid, the whole plane.
         PredictionRecord(2.0, EventPrediction.invalid(2.0, "garbled"), Tracks(2.0), 0.0),
-        # t_k = 3: no answer at all.
     ]
+
+
+def test_error_entries_follow_the_occupancy():
+    index = INDEX
+    inventory = [BALL, BOX]
+    records = _ball_and_box_records()
     # The truth: the ball at rest at the origin, the box low at x = 5.3.
     truth = _truth([[0.0, 0.0], [5.3, 0.0]], [0.0, 0.0])
     e = trajectory_errors(records, truth, inventory, index)
@@ -147,20 +153,7 @@ def test_error_entries_follow_the_occupancy():
 
 
 def test_answer_classes_follow_the_index_set():
-    index = IndexSet(("ball", "box", "absent"), np.array([1.0, 2.0, 3.0]), KNOTS, horizon=4.0)
-    centres = {"ball": (0.0, 0.0, 0.15), "box": (5.0, 0.0, 0.2)}
-    records = [
-        _record(
-            1.0,
-            [
-                ObjectEvent("ball", "uncertain", "displacement", None, _rows(0.1)),
-                ObjectEvent("box", "uncertain", "displacement", None, _rows(0.0)),
-            ],
-            centres,
-        ),
-        PredictionRecord(2.0, EventPrediction.invalid(2.0, "garbled"), Tracks(2.0), 0.0),
-    ]
-    classes = trajectory_classes(records, [BALL, BOX], index)
+    classes = trajectory_classes(_ball_and_box_records(), [BALL, BOX], INDEX)
     # The ball is moving at 1 s; everything else (still, invalid, no answer, absent) is 0.
     np.testing.assert_array_equal(classes, [[1, 0, 0], [0, 0, 0], [0, 0, 0]])
 
