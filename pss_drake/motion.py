@@ -319,9 +319,7 @@ def reference_centre(
         if np.asarray(track.times).size == 0 and obj is not None and obj.placed is not None:
             return np.array(obj.placed, dtype=float)  # not seen yet: where it was placed
         return None
-    times = np.asarray(track.times, dtype=float)
-    i = int(np.searchsorted(times, t_k + _SAME_TIME, side="right")) - 1
-    age = max(0.0, t_k - float(times[i]))
+    age = sample_age(track, t_k)
     velocity = np.asarray(track.velocity, dtype=float)
     if age == 0.0 or velocity.shape != (3,) or not np.all(np.isfinite(velocity)):
         return center
