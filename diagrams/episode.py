@@ -51,6 +51,13 @@ BACKUP_HORIZON = {"ceiling": 8.0, "stack": 2.5, "dominoes": 2.5}
 routes)."""
 DEFAULT_BACKUP_HORIZON = 2.5
 """Backup horizon of a user scenario, s (the authors' route scenes)."""
+
+
+def backup_horizon(case: CaseSpec) -> float:
+    """The backup and current-geometry horizon of ``case``'s scenario, s."""
+    return BACKUP_HORIZON.get(case.scenario, DEFAULT_BACKUP_HORIZON)
+
+
 GOAL_HOLD = 0.5
 """An episode ends this long after the robot reached its goal, s."""
 
@@ -139,8 +146,7 @@ def build_episode(
     go1 = add_episode_go1(builder, scene, go1_scene, pose, policy=policy)
     plant = go1.plant
     objects, measured = add_object_geometry(builder, case, scene, plant)
-    horizon = BACKUP_HORIZON.get(case.scenario, DEFAULT_BACKUP_HORIZON)
-    config = filter_config or FilterConfig(backup_horizon=horizon)
+    config = filter_config or FilterConfig(backup_horizon=backup_horizon(case))
     static = fixed_obstacles(model, scene.fixed_obstacles)
 
     # Filter state: measured position, commanded velocity.
@@ -249,10 +255,9 @@ def add_object_geometry(builder, case, scene, plant) -> tuple[ObjectGeoms, Curre
     """The objects' geoms and the measured-geometry system (the baselines' occupancy and the
     monitor's clearance), wired to the plant's state."""
     objects = ObjectGeoms.from_model(plant.world.model, scene.objects)
-    horizon = BACKUP_HORIZON.get(case.scenario, DEFAULT_BACKUP_HORIZON)
     measured = builder.AddNamedSystem(
         "object_geometry",
-        CurrentGeometry(model=plant.world.model, objects=objects, horizon=horizon),
+        CurrentGeometry(model=plant.world.model, objects=objects, horizon=backup_horizon(case)),
     )
     builder.Connect(plant.GetOutputPort("state"), measured.GetInputPort("state"))
     return objects, measured
