@@ -208,6 +208,7 @@ def run_batch(
         "skipped": len(configs) - len(pending) - len(unavailable),
         "ran": len(pending),
         "unavailable": len(unavailable),
+        "unavailable_reasons": {m: r for m, r in sorted(reasons.items()) if r is not None},
         "errors": errors,
         "results": str(out / RESULTS_FILE),
     }

@@ -49,12 +49,7 @@ def main(args: argparse.Namespace) -> int:
         f" {counts['errors']} errors) in {wall:.0f} s with {args.workers} worker(s);"
         f" rows in {counts['results']}"
     )
-    if counts["unavailable"]:
-        from .methods import unavailable_reason
-
-        for method in sorted({c.method for c in configs}):
-            reason = unavailable_reason(method)
-            if reason:
-                print(f"{method}: unavailable, recorded as n/a rows: {reason}")
+    for method, reason in counts["unavailable_reasons"].items():
+        print(f"{method}: unavailable, recorded as n/a rows: {reason}")
     print(f"summarize with: pss-drake summarize {args.out}")
     return 0 if counts["errors"] == 0 else 1

@@ -217,6 +217,7 @@ def test_batch_rows_errors_and_resume(tmp_path):
         "ran": 2,
         "errors": 1,
         "unavailable": 0,
+        "unavailable_reasons": {},
         "results": str(tmp_path / "results.jsonl"),
     }
     rows = read_rows(tmp_path)

@@ -88,6 +88,7 @@ def test_benchmark_records_an_unavailable_omnivla_as_n_a(tmp_path, monkeypatch):
     configs = configurations([case_by_id("stack_00")], ["omnivla"], poses=2)
     counts = run_batch(configs, tmp_path, progress=False)
     assert counts["ran"] == 0 and counts["unavailable"] == 2 and counts["errors"] == 0
+    assert "no OmniVLA checkpoint" in counts["unavailable_reasons"]["omnivla"]
     rows = read_rows(tmp_path)
     assert len(rows) == 2 and all("no OmniVLA checkpoint" in r["unavailable"] for r in rows)
     summary = summarize_rows(rows)
