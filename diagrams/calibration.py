@@ -60,8 +60,9 @@ from .pss import pss_perception
 
 BLOCK = 30
 """Trajectories per seed: ten cases of each of the three scenarios."""
-TRAJECTORY_FORMAT = 2
-"""Layout of a saved trajectory: 2 adds the event class of every answer."""
+TRAJECTORY_FORMAT = 3
+"""Layout of a saved trajectory: 2 adds the event class of every answer, 3 the class
+``unseen`` (an answer for an object not measured yet)."""
 CASES_PER_SCENARIO = 10
 
 
@@ -188,13 +189,14 @@ def save_trajectory(
 
 def load_trajectory(path: Path) -> tuple[np.ndarray | None, np.ndarray | None, dict]:
     """``(errors, classes, meta)`` of a saved trajectory (arrays None for a failed one).
-    Raises ``ValueError`` for a file of an older format (it has no event classes)."""
+    Raises ``ValueError`` for a file of another format (older ones lack event classes, or
+    the class ``unseen``)."""
     with np.load(path) as f:
         meta = json.loads(str(f["meta"]))
         if meta.get("format") != TRAJECTORY_FORMAT:
             raise ValueError(
                 f"{path} is a calibration trajectory of format {meta.get('format', 1)}, this "
-                f"code reads format {TRAJECTORY_FORMAT} (with event classes); delete the "
+                f"code reads format {TRAJECTORY_FORMAT} (with its event classes); delete the "
                 "trajectory folder and run `pss-drake calibrate` again"
             )
         if meta.get("error"):

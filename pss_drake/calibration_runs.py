@@ -30,8 +30,8 @@ from pss_drake.conformal import (
     EVENT_CLASSES,
     TIME_TOLERANCE,
     IndexSet,
+    answer_class,
     class_keys,
-    event_class,
     index_set_config,
     position_errors,
 )
@@ -240,7 +240,7 @@ def trajectory_classes(
 ) -> np.ndarray:
     """The event class of every answer at the index set's observation times, ``(n_obj,
     n_obs)`` indices into :data:`~pss_drake.conformal.EVENT_CLASSES`
-    (:func:`~pss_drake.conformal.event_class`), laid out as :func:`trajectory_errors`. An
+    (:func:`~pss_drake.conformal.answer_class`), laid out as :func:`trajectory_errors`. An
     object without an answer at ``t_k`` (no record, an invalid answer, an object the case
     lacks) is filed as still: its entries are then +inf (no answer) or 0 (whole plane,
     absent), so its row changes no sigma it should not, and a missing answer still scores +inf.
@@ -249,16 +249,14 @@ def trajectory_classes(
     classes = np.zeros((n_obj, n_obs), dtype=np.int8)
     rows = {i: k for k, i in enumerate(index_set.object_ids)}
     by_time = {round(r.t_k, 6): r for r in records}
-    moving = EVENT_CLASSES.index("moving")
     for o, t_k in enumerate(index_set.observation_times):
         record = by_time.get(round(float(t_k), 6))
         if record is None or not record.prediction.valid:
             continue
         for obj in inventory:
             try:
-                event = record.prediction.event(obj.object_id)
+                label = answer_class(record.prediction, record.tracks, obj.object_id)
             except KeyError:
                 continue
-            if event_class(event) == "moving":
-                classes[rows[obj.object_id], o] = moving
+            classes[rows[obj.object_id], o] = EVENT_CLASSES.index(label)
     return classes

@@ -16,9 +16,10 @@ horizon, or, in a class-split set, an answer of the other class); entries past t
 are ignored.
 
 The paper's sigma depends on the index only. pss-drake's may also depend on what the answer
-says of the object, still or moving (:func:`event_class`): the object ids of a class-split
-index set are keys ``object@class`` (:func:`class_keys`, :func:`split_by_class`), and the
-occupancy looks sigma up under the class of the answer it draws.
+says of the object, still, moving or not measured yet (:func:`event_class`,
+:func:`answer_class`): the object ids of a class-split index set are keys ``object@class``
+(:func:`class_keys`, :func:`split_by_class`), and the occupancy looks sigma up under the
+class of the answer it draws.
 
 - ``sigma_j(s; t_k)``: the normaliser, the largest training error at that index (finite
   errors only), floored at :data:`SIGMA_FLOOR` (:func:`sigma_table`); past the horizon,
@@ -95,7 +96,7 @@ _INF = "inf"
 SHIPPED_CALIBRATION = "calibration.json"
 """The calibration the ``pss`` method uses, package data of :mod:`pss_drake.models`, made by
 ``pss-drake calibrate --out models/calibration.json``."""
-EVENT_CLASSES = ("still", "moving")
+EVENT_CLASSES = ("still", "moving", "unseen")
 """What an answer says of an object (:func:`event_class`); a class-split index set keeps one
 sigma row per object and class (:func:`class_key`)."""
 STILL_DISTANCE = 0.05
@@ -309,19 +310,25 @@ def sigma_lookup(
 # ----------------------------------------------------------------------------- classes
 
 
-def event_class(event: ObjectEvent) -> str:
-    """What the answer says of the object: ``"moving"`` or ``"still"``.
+def event_class(event: ObjectEvent, measured: bool = True) -> str:
+    """What the answer says of the object: ``"moving"``, ``"still"`` or ``"unseen"``.
 
-    Still: at rest, supported with no release (secure), or a displacement forecast that keeps
-    it within :data:`STILL_DISTANCE` in the plane. Moving: a release interval, a free fall, or
-    a displacement forecast beyond that.
+    Unseen (``measured`` False): the object had no measured sample by ``t_k``, so the answer
+    starts from where it was placed (a ball too far away to resolve yet, rolling in); such an
+    answer errs by however far the object went unobserved, and keeping it in a row of its own
+    keeps that from widening the disks of the objects that were measured. Still: at rest,
+    supported with no release (secure), or a displacement forecast that keeps it within
+    :data:`STILL_DISTANCE` in the plane. Moving: a release interval, a free fall, or a
+    displacement forecast beyond that.
 
     sigma may depend on this (one row per object and class, :func:`class_key`): the class is
-    a fixed function of the answer alone, so the score stays a fixed function of (answer,
-    truth) and split conformal's guarantee holds unchanged (normalised conformal prediction
-    with an input-dependent normaliser). It keeps the large errors of objects predicted to
-    move from widening the disks of objects predicted to stay.
+    a fixed function of the answer and the tracks it was made from, so the score stays a
+    fixed function of (input, answer, truth) and split conformal's guarantee holds unchanged
+    (normalised conformal prediction with an input-dependent normaliser). It keeps the large
+    errors of objects predicted to move from widening the disks of objects predicted to stay.
     """
+    if not measured:
+        return "unseen"
     if event.mechanism == DISPLACEMENT:
         rows = np.asarray(event.displacements, dtype=float)
         moved = float(np.max(np.linalg.norm(rows[:, 1:3], axis=1))) if rows.size else 0.0
@@ -331,6 +338,16 @@ def event_class(event: ObjectEvent) -> str:
     if event.mechanism == "supported" and event.release_interval is None:
         return "still"
     return "moving"
+
+
+def answer_class(prediction: EventPrediction, tracks: Tracks, object_id: str) -> str:
+    """:func:`event_class` of ``prediction``'s answer for ``object_id``, unseen when its track
+    in ``tracks`` (what the prediction was made from) has no sample at or before ``t_k``.
+    Raises ``KeyError`` for an object the prediction or the tracks lack."""
+    track = tracks.get(object_id)
+    times = np.asarray(track.times, dtype=float).ravel()
+    measured = bool(np.any(times <= float(prediction.t_k) + TIME_TOLERANCE))
+    return event_class(prediction.event(object_id), measured)
 
 
 def class_key(object_id: str, event_class: str) -> str:
@@ -984,9 +1001,9 @@ def predicted_occupancy(
         rho = np.zeros((len(ids), s.size))
         if calibration is not None:
             rho = np.stack(
-                [calibration.rho(j, t_k, s, event_class(prediction.event(j))) for j in ids]
+                [calibration.rho(j, t_k, s, answer_class(prediction, tracks, j)) for j in ids]
             )
-    except (ForecastError, CalibrationError):
+    except (ForecastError, CalibrationError, KeyError):
         return whole_plane(t_k, ids)
     r_j = np.array([o.radius for o in inventory], dtype=float)
     mean = np.stack([f.mean_xy for f in forecasts])

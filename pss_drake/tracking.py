@@ -34,6 +34,15 @@ body. Such a detection moves a track only when it lies beyond the object's circu
 otherwise it is treated like a miss. Without this, the last biased view of a block passed at
 1 m, or of a panel lying at the bottom of the image, stayed the object's belief for the rest
 of the episode (0.2-0.6 m off in calibration pilots).
+
+When it does move the track, the sample is not the visible part's centroid either: the view
+only says that the centre lies within ``reach`` of every visible point, a disk in the plane
+about the visible centroid of radius ``reach`` less the visible points' planar half-spread.
+The sample's planar centre is the point of that disk nearest the latest sample (the object
+moved no farther than the view demands), its height the detection's
+(:func:`_partial_sample`). A fixture falling past the top of the image shows a sliver of its
+lower edge 0.5 m to the side of its centre; taking the sliver for the centre put the fallen
+panel 0.6-0.7 m from where it lay for the rest of the episode.
 """
 
 from __future__ import annotations
@@ -237,16 +246,40 @@ def _partial_view_only(old: ObjectTrack, detections: Detections, i: int) -> bool
     return moved <= float(detections.reach[i])
 
 
+def _partial_sample(old: ObjectTrack, detections: Detections, i: int) -> np.ndarray:
+    """The sample (3,) a partial view (:attr:`Detections.partial`) of object ``i`` gives its
+    track: the centroid, except in the plane, where it is the point nearest the track's latest
+    sample of the disk about the centroid of radius ``reach`` less the visible points' planar
+    half-spread (the centres every visible point allows). A whole view, or a first one, gives
+    its centroid."""
+    centroid = np.asarray(detections.centroids[i], dtype=float)
+    if detections.partial is None or not detections.partial[i] or old.times.size == 0:
+        return centroid.copy()
+    extent = np.asarray(detections.extents[i], dtype=float)
+    half_spread = (
+        0.5 * float(np.hypot(extent[0], extent[1])) if np.all(np.isfinite(extent)) else 0.0
+    )
+    radius = max(float(detections.reach[i]) - half_spread, 0.0)
+    offset = old.centroids[-1, :2] - centroid[:2]
+    distance = float(np.linalg.norm(offset))
+    sample = centroid.copy()
+    if distance > radius:
+        sample[:2] = centroid[:2] + offset * (radius / distance)
+    else:
+        sample[:2] = old.centroids[-1, :2]
+    return sample
+
+
 def update_tracks(
     tracks: Tracks, detections: Detections, config: TrackerConfig | None = None
 ) -> Tracks:
     """``tracks`` advanced by one frame's detections (same object order).
 
-    A seen object gets the sample ``(time, centroid)`` appended, samples older than
-    ``history`` before it dropped, its extent replaced and its velocity refitted; an unseen
-    one, or one seen only cut off and not moved (:func:`_partial_view_only`), keeps
-    everything but ``seen`` (False). A frame not newer than ``tracks.t`` (or with a NaN
-    time) changes nothing.
+    A seen object gets the sample ``(time, centroid)`` appended (a partial view's sample is
+    :func:`_partial_sample`), samples older than ``history`` before it dropped, its extent
+    replaced and its velocity refitted; an unseen one, or one seen only cut off and not moved
+    (:func:`_partial_view_only`), keeps everything but ``seen`` (False). A frame not newer
+    than ``tracks.t`` (or with a NaN time) changes nothing.
     """
     config = config or TrackerConfig()
     t = float(detections.time)
@@ -273,7 +306,7 @@ def update_tracks(
             )
             continue
         times = np.append(old.times, t)
-        centroids = np.vstack([old.centroids, detections.centroids[i]])
+        centroids = np.vstack([old.centroids, _partial_sample(old, detections, i)])
         keep = times >= t - config.history - 1e-9
         times, centroids = times[keep], centroids[keep]
         recent = times >= t - config.velocity_window - 1e-9

@@ -13,6 +13,7 @@ from pydrake.common.value import AbstractValue
 from pss_drake.conformal import (
     CALIBRATION_VERSION,
     CEILING_INDEX,
+    EVENT_CLASSES,
     PARKED_CENTER,
     ROUTE_INDEX,
     SIGMA_FLOOR,
@@ -20,6 +21,7 @@ from pss_drake.conformal import (
     CalibrationError,
     CalibrationSet,
     IndexSet,
+    answer_class,
     calibrate,
     calibrate_set,
     calibration_to_dict,
@@ -547,35 +549,50 @@ def test_event_class_of_each_kind_of_answer():
     assert event_class(ObjectEvent("panel", "secure", "supported", None)) == "still"
     assert event_class(ObjectEvent("panel", "grounded", "rest", None)) == "still"
     assert event_class(ObjectEvent("panel", "detached", "free_fall", None)) == "moving"
+    # Not measured by t_k: unseen, whatever the answer says.
+    assert event_class(BALL_EVENT, measured=False) == "unseen"
+    assert event_class(still, measured=False) == "unseen"
 
 
 def test_split_by_class_files_each_entry_under_its_answer_class():
     rng = np.random.default_rng(0)
     errors = rng.uniform(0.0, 1.0, size=(4, 2, 3, 5))
     errors[1, 0, 2, 0] = np.inf
-    classes = rng.integers(0, 2, size=(4, 2, 3))
+    n_cls = len(EVENT_CLASSES)
+    classes = rng.integers(0, n_cls, size=(4, 2, 3))
     split = split_by_class(errors, classes)
-    assert split.shape == (4, 4, 3, 5)
+    assert split.shape == (4, 2 * n_cls, 3, 5)
     for c, j, o in np.ndindex(4, 2, 3):
         k = classes[c, j, o]
-        np.testing.assert_array_equal(split[c, 2 * j + k, o], errors[c, j, o])
-        assert np.isnan(split[c, 2 * j + 1 - k, o]).all()
+        np.testing.assert_array_equal(split[c, n_cls * j + k, o], errors[c, j, o])
+        others = [n_cls * j + m for m in range(n_cls) if m != k]
+        assert np.isnan(split[c, others, o]).all()
     # The max score over the split set is the same with a sigma that does not depend on the
-    # class, and an entry of the other class is no entry at all.
+    # class, and an entry of another class is no entry at all.
     sigma = rng.uniform(0.1, 1.0, size=(2, 3, 5))
-    np.testing.assert_array_equal(scores(split, np.repeat(sigma, 2, axis=0)), scores(errors, sigma))
+    np.testing.assert_array_equal(
+        scores(split, np.repeat(sigma, n_cls, axis=0)), scores(errors, sigma)
+    )
     with pytest.raises(CalibrationError, match="EVENT_CLASSES"):
-        split_by_class(errors, classes + 1)
+        split_by_class(errors, classes + n_cls)
 
 
 def test_a_class_split_calibration_looks_sigma_up_under_the_answer_class():
     keys = class_keys(("panel", "ball"))
-    assert keys == ("panel@still", "panel@moving", "ball@still", "ball@moving")
+    assert keys == (
+        "panel@still",
+        "panel@moving",
+        "panel@unseen",
+        "ball@still",
+        "ball@moving",
+        "ball@unseen",
+    )
     cal = _calibration(object_ids=keys)
     assert cal.index_set.class_split and not _calibration().index_set.class_split
     s = np.array([0.5])
-    np.testing.assert_allclose(cal.rho("ball", T_K, s, "moving"), 2.0 * cal.sigma[3, 1, 1])
-    np.testing.assert_allclose(cal.rho("ball", T_K, s, "still"), 2.0 * cal.sigma[2, 1, 1])
+    np.testing.assert_allclose(cal.rho("ball", T_K, s, "moving"), 2.0 * cal.sigma[4, 1, 1])
+    np.testing.assert_allclose(cal.rho("ball", T_K, s, "still"), 2.0 * cal.sigma[3, 1, 1])
+    np.testing.assert_allclose(cal.rho("ball", T_K, s, "unseen"), 2.0 * cal.sigma[5, 1, 1])
     with pytest.raises(CalibrationError, match="event class"):
         cal.rho("ball", T_K, s)
     # The occupancy draws the ball (moving) and the panel (a release: moving) so.
@@ -585,7 +602,37 @@ def test_a_class_split_calibration_looks_sigma_up_under_the_answer_class():
         BALL.radius
         + forecast(PREDICTION, TRACKS, [BALL], future_times=occ.times - T_K)[0].spread[at]
     )
-    np.testing.assert_allclose(occ.radii[1, at], radius + 2.0 * cal.sigma[3, 1, 1])
+    np.testing.assert_allclose(occ.radii[1, at], radius + 2.0 * cal.sigma[4, 1, 1])
+    # A ball with no measured sample by t_k (drawn where it was placed) is looked up unseen.
+    unseen = Tracks(
+        T_K,
+        (
+            TRACKS.get("panel"),
+            ObjectTrack(
+                "ball",
+                np.zeros(0),
+                np.zeros((0, 3)),
+                np.full(3, np.nan),
+                np.zeros(3),
+                False,
+                np.nan,
+            ),
+        ),
+    )
+    placed = SceneObject(
+        "ball",
+        "ball",
+        BALL.radius,
+        shape="sphere",
+        size=(BALL.radius,),
+        placed=(2.0, 0.5, BALL.radius),
+    )
+    assert answer_class(PREDICTION, unseen, "ball") == "unseen"
+    assert answer_class(PREDICTION, TRACKS, "ball") == "moving"
+    occ = predicted_occupancy(PREDICTION, unseen, [PANEL, placed], cal)
+    at = np.isclose(occ.times - T_K, 0.5)
+    spread = forecast(PREDICTION, unseen, [placed], future_times=occ.times - T_K)[0].spread[at]
+    np.testing.assert_allclose(occ.radii[1, at], BALL.radius + spread + 2.0 * cal.sigma[5, 1, 1])
     with pytest.raises(CalibrationError, match="mixes"):
         IndexSet(("panel@still", "ball"), np.array([1.0]), np.array([0.5]))
 

@@ -169,6 +169,32 @@ def test_falling_panel_is_free_fall(predictor):
     assert (e.attachment_state, e.mechanism, e.release_interval) == ("detached", "free_fall", None)
 
 
+def test_panel_seen_last_below_any_hang_is_falling(predictor):
+    """A stale track that last saw the panel in mid-air, lower than a support can hold it
+    (a sliver seen as it fell past the image), is answered falling however still the track
+    looks; a panel hanging from one edge is not."""
+    t_k = predictor.prior.level_interval[1] + 0.5  # a level, still panel is secure by now
+    placed = dataclasses.replace(PANEL, placed=(1.2, 0.0, 2.0))
+    times = np.array([t_k - 0.8])
+    mid_air = make_track("panel", times, [[1.2, 0.1, 1.1]], [0.04, 0.2, 0.08], [0.0, 0.0, 0.0])
+    e = predictor.predict(request(t_k, "ceiling", [mid_air], [placed])).event("panel")
+    assert (e.attachment_state, e.mechanism) == ("detached", "free_fall")
+    # Without a placed centre the track's highest sample is where it hung.
+    history = make_track(
+        "panel",
+        [t_k - 1.5, t_k - 0.8],
+        [[1.2, 0.0, 2.0], [1.2, 0.1, 1.1]],
+        [0.04, 0.2, 0.08],
+        [0.0, 0.0, 0.0],
+    )
+    e = predictor.predict(request(t_k, "ceiling", [history], [PANEL])).event("panel")
+    assert (e.attachment_state, e.mechanism) == ("detached", "free_fall")
+    # Hanging from one edge drops the centre by at most half the longest side: not falling.
+    hanging = make_track("panel", times, [[1.2, 0.1, 1.5]], TILTED_EXTENT, [0.0, 0.0, 0.0])
+    e = predictor.predict(request(t_k, "ceiling", [hanging], [placed])).event("panel")
+    assert (e.attachment_state, e.mechanism) == ("loose", "supported")
+
+
 def test_resting_panel_is_rest(predictor):
     req = panel_request(9.0, lambda t: np.full_like(t, 0.04), np.array([1.1, 0.5, 0.08]))
     e = predictor.predict(req).event("panel")

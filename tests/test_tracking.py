@@ -328,6 +328,36 @@ def test_a_partial_view_moves_a_track_only_beyond_its_reach():
     assert whole.seen and whole.times.tolist() == [0.0, 0.05]
 
 
+def test_a_partial_view_that_moves_a_track_gives_the_nearest_centre_it_allows():
+    tracks = update_tracks(initial_tracks(["a"]), _one(0.0, [1.0, 0.0, 2.0], partial=False))
+
+    def sliver(t, centroid):
+        d = _one(t, centroid, partial=True)
+        return Detections(
+            d.time,
+            d.seen,
+            d.centroids,
+            np.array([[0.06, 0.08, 0.05]]),
+            d.areas,
+            d.pixels,
+            d.partial,
+            np.array([0.6]),
+        )
+
+    # A sliver of the lower edge seen as the object fell: beyond reach (it dropped 0.9 m),
+    # but the centre may lie anywhere within 0.6 - 0.05 m of it in the plane, the last
+    # sample's planar centre included: the sample keeps that and takes the sliver's height.
+    fell = update_tracks(tracks, sliver(0.05, [1.2, -0.4, 1.1])).get("a")
+    assert fell.seen and fell.times.tolist() == [0.0, 0.05]
+    np.testing.assert_allclose(fell.centroid, [1.0, 0.0, 1.1])
+    # Farther off in the plane: the point of that disk nearest the last sample.
+    far = update_tracks(tracks, sliver(0.05, [2.0, 0.0, 1.1])).get("a")
+    np.testing.assert_allclose(far.centroid, [2.0 - 0.55, 0.0, 1.1])
+    # A whole view is taken as it is.
+    whole = update_tracks(tracks, _one(0.05, [2.0, 0.0, 1.1], partial=False)).get("a")
+    np.testing.assert_allclose(whole.centroid, [2.0, 0.0, 1.1])
+
+
 def test_detections_of_another_inventory_are_rejected():
     detections = Detections(
         1.0,

@@ -10,6 +10,8 @@ used.
 
 - falling fast (``v_z < -fall_speed``) -> ``detached`` / ``free_fall``;
 - low (centre below ``rest_height``) and slow -> ``grounded`` / ``rest``;
+- off the floor but lower than any support can hold it (more than half its longest side
+  below where it hung) -> ``detached`` / ``free_fall`` (seen last mid-fall);
 - high, hanging tilted from one support (vertical extent well beyond the panel's thickness,
   or a drop of the centroid seen in the track history) -> ``loose`` / ``supported`` with a
   release interval: the fitted prior ``[a, b]`` of the time from the first release to the
@@ -216,6 +218,10 @@ class CeilingRules:
     sample, m (it drops ~0.2 m as the panel droops), ..."""
     plateau: float = 0.3
     """... after holding level for at least this long, s, ..."""
+    hang_margin: float = 0.1
+    """A centre more than half the panel's longest side plus this below where it hung (its
+    placed centre, else the highest sample of its track) is below any pose a support can
+    hold it in: it is falling, m."""
     plateau_band: float = 0.02
     """... within this band, m; the onset is the first sample below the band. A panel
     swinging from one support (about +-0.06 m, period ~1.2 s) holds no such plateau, so its
@@ -363,6 +369,13 @@ class WorldModelPredictor:
                 "release_interval_s": None,
                 "motion": "low and moving: settling on the floor",
             }
+        if _below_any_hang(obj, track, centre, request.t_k, rules):
+            return answer | {
+                "attachment_state": "detached",
+                "evolution": "free_fall",
+                "release_interval_s": None,
+                "motion": "below where any support could hold it: falling",
+            }
         thickness = min(obj.size) if obj.shape == "box" and len(obj.size) == 3 else 0.0
         extent_z = float(np.asarray(track.extent, dtype=float)[2])
         tilted = np.isfinite(extent_z) and extent_z > thickness + rules.tilt_extent
@@ -402,6 +415,23 @@ class WorldModelPredictor:
             "release_interval_s": interval,
             "motion": motion,
         }
+
+
+def _below_any_hang(
+    obj: SceneObject, track: ObjectTrack, centre: np.ndarray, t_k: float, rules: CeilingRules
+) -> bool:
+    """Whether the fixture's centre is lower than any support can hold it: more than half its
+    longest side plus :attr:`CeilingRules.hang_margin` below where it hung (the placed
+    centre, else the highest sample of the track). Hanging from one edge drops the centre by
+    at most half the longest side; a centre below that, off the floor, is in the air (a
+    fixture seen last mid-fall, out of view since)."""
+    if obj.placed is not None:
+        hung = float(obj.placed[2])
+    else:
+        _, centroids = _samples(track, t_k)
+        hung = float(np.max(centroids[:, 2]))
+    longest = max(obj.size) if obj.shape == "box" and len(obj.size) == 3 else 0.0
+    return float(centre[2]) < hung - 0.5 * longest - rules.hang_margin
 
 
 def _tilt_onset(times: np.ndarray, z: np.ndarray, rules: CeilingRules) -> float | None:
