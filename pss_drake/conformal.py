@@ -449,8 +449,9 @@ def sigma_table(
     left out. ``mask`` (:attr:`IndexSet.mask`) marks the (t_k, s) in the set; an entry outside
     it, or inside it without any finite training error (every training trajectory left it
     uncovered), gets the largest sigma of the same object and future time (else of the
-    object), a conservative extension. Raises :class:`CalibrationError` if an index has no
-    finite training error and there is no mask, or an object has none anywhere in the set.
+    object), a conservative extension; a row without any gets, entry by entry, the largest
+    of the other rows. Raises :class:`CalibrationError` if an index has no finite training
+    error and there is no mask, or no row has one anywhere in the set.
     """
     if pooling not in SIGMA_POOLINGS:
         raise CalibrationError(f"unknown sigma pooling {pooling!r}; choose from {SIGMA_POOLINGS}")
@@ -488,15 +489,20 @@ def sigma_table(
     if inside is None:
         return sigma
     known = inside & seen
-    if not np.all(known.any(axis=(1, 2))):
+    empty = ~known.any(axis=(1, 2))
+    if np.all(empty):
         raise CalibrationError(
-            "an object has no finite training error anywhere in the index set; add training "
-            "trajectories"
+            "no index-set row has a finite training error anywhere in the index set; add "
+            "training trajectories"
         )
     column = np.where(known, sigma, -np.inf).max(axis=1, keepdims=True)  # (n_obj, 1, n_fut)
     whole = np.where(known, sigma, -np.inf).max(axis=(1, 2), keepdims=True)
     extension = np.where(np.isfinite(column), column, whole)
-    return np.where(known, sigma, np.broadcast_to(extension, sigma.shape))
+    sigma = np.where(known, sigma, np.broadcast_to(extension, sigma.shape))
+    # A row no training trajectory has an entry of (a class no answer of that object had):
+    # at each entry the largest sigma of the other rows, a conservative extension.
+    sigma[empty] = sigma[~empty].max(axis=0)
+    return sigma
 
 
 def scores(cal_errors: np.ndarray, sigma: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:

@@ -153,7 +153,11 @@ def test_entries_outside_the_index_set_are_ignored_and_extended():
     train[:, 0, 1, 0] = np.inf
     extended = sigma_table(train, mask)
     assert extended[0, 1, 0] == max(inside[0, 0, 0], inside[0, 2, 0])
+    # A row without any training error (a class no answer had): the largest of the other
+    # rows, entry by entry.
     train[:, 1] = np.inf
+    np.testing.assert_array_equal(sigma_table(train, mask)[1], extended[0])
+    train[:, 0] = np.inf
     with pytest.raises(CalibrationError, match="anywhere"):
         sigma_table(train, mask)
     with pytest.raises(CalibrationError, match="horizon"):
