@@ -55,7 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--class-split",
         action=argparse.BooleanOptionalAction,
         default=True,
-        help="sigma per object and event class (still / moving), or per object",
+        help="sigma per object and event class (still / moving / unseen), or per object",
     )
     parser.add_argument(
         "--sigma",

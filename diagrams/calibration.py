@@ -292,14 +292,14 @@ def calibration_from_runs(
     n_train + n_cal - 1`` (scores, q_hat) saved in ``directory``.
 
     The normaliser: with ``class_split`` one sigma row per object and event class
-    (:func:`~pss_drake.conformal.event_class`), else per object; ``pooling`` (see
+    (:func:`~pss_drake.conformal.answer_class`), else per object; ``pooling`` (see
     :func:`~pss_drake.conformal.sigma_table`) ``"row"`` takes each row's largest training
     error over all its times, ``"index"`` (the paper) the largest at each entry. The
     default, split rows pooled, is what the shipped calibration uses: with 30 training
     trajectories per scenario the largest of 30 errors at one entry is a noisy normaliser,
-    and a later trajectory that errs where the 30 happened not to sets q_hat (on the first
-    150 trajectories of the stream, 60 for sigma and 90 for scores: q_hat 4.1 per entry, 1.2
-    per split row; the paper's per-entry sigma split by class, 16)."""
+    and a later trajectory that errs where the 30 happened not to sets q_hat (on the
+    shipped calibration's trajectories: q_hat 2.50 per object entry, 4.40 per object-and-
+    class entry, 1.04 per object row, 1.11 per object-and-class row)."""
     train, train_meta = _gather(directory, range(n_train), class_split)
     cal, cal_meta = _gather(directory, range(n_train, n_train + n_cal), class_split)
     index_sets = {s: scenario_index_set(s, class_split=class_split) for s in SCENARIOS}
