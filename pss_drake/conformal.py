@@ -66,6 +66,7 @@ from pss_drake.motion import (
     MotionConfig,
     disk_nodes,
     forecast,
+    latest_sample,
     native_future_times,
 )
 from pss_drake.occupancy import Occupancy, whole_plane
@@ -344,9 +345,7 @@ def answer_class(prediction: EventPrediction, tracks: Tracks, object_id: str) ->
     """:func:`event_class` of ``prediction``'s answer for ``object_id``, unseen when its track
     in ``tracks`` (what the prediction was made from) has no sample at or before ``t_k``.
     Raises ``KeyError`` for an object the prediction or the tracks lack."""
-    track = tracks.get(object_id)
-    times = np.asarray(track.times, dtype=float).ravel()
-    measured = bool(np.any(times <= float(prediction.t_k) + TIME_TOLERANCE))
+    measured = latest_sample(tracks.get(object_id), float(prediction.t_k)) >= 0
     return event_class(prediction.event(object_id), measured)
 
 

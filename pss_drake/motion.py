@@ -279,6 +279,13 @@ def disk_nodes(low: np.ndarray) -> np.ndarray:
     return out
 
 
+def latest_sample(track: ObjectTrack, t_k: float) -> int:
+    """Index of the track's latest sample at or before ``t_k`` (samples later than a
+    prediction are not what it saw); -1 without one."""
+    times = np.asarray(track.times, dtype=float)
+    return int(np.searchsorted(times, t_k + _SAME_TIME, side="right")) - 1
+
+
 def centre_at(track: ObjectTrack, t_k: float, max_age: float | None = None) -> np.ndarray | None:
     """The centre the predictor saw at ``t_k``: the track's latest sample at or before ``t_k``
     (3,). Tracks newer than the prediction are read back to ``t_k`` (their later samples are
@@ -288,7 +295,7 @@ def centre_at(track: ObjectTrack, t_k: float, max_age: float | None = None) -> n
     centroids = np.asarray(track.centroids, dtype=float)
     if times.size == 0 or centroids.shape != (times.size, 3):
         return None
-    i = int(np.searchsorted(times, t_k + _SAME_TIME, side="right")) - 1
+    i = latest_sample(track, t_k)
     if i < 0 or (max_age is not None and t_k - times[i] > max_age):
         return None
     centre = centroids[i]
@@ -298,9 +305,8 @@ def centre_at(track: ObjectTrack, t_k: float, max_age: float | None = None) -> n
 def sample_age(track: ObjectTrack, t_k: float) -> float:
     """How much older than ``t_k`` the track's latest sample at or before it is [s]; 0
     without one (an object not seen yet starts where it was placed, at rest)."""
-    times = np.asarray(track.times, dtype=float)
-    i = int(np.searchsorted(times, t_k + _SAME_TIME, side="right")) - 1
-    return max(0.0, float(t_k - times[i])) if i >= 0 else 0.0
+    i = latest_sample(track, t_k)
+    return max(0.0, float(t_k - float(np.asarray(track.times)[i]))) if i >= 0 else 0.0
 
 
 def reference_centre(

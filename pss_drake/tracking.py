@@ -232,6 +232,12 @@ def initial_tracks(object_ids: Sequence[str]) -> Tracks:
     )
 
 
+def _partial_on_track(old: ObjectTrack, detections: Detections, i: int) -> bool:
+    """Whether object ``i``'s detection is a partial view (:attr:`Detections.partial`) of an
+    object its track has a sample of (a first view is taken as it is)."""
+    return detections.partial is not None and bool(detections.partial[i]) and old.times.size > 0
+
+
 def _partial_view_only(old: ObjectTrack, detections: Detections, i: int) -> bool:
     """Whether object ``i`` of ``detections`` gives no measurement for its track: not seen,
     or seen only partially (:attr:`Detections.partial`: cut off by the image border, or from
@@ -240,7 +246,7 @@ def _partial_view_only(old: ObjectTrack, detections: Detections, i: int) -> bool
     where it was; beyond it, the object has moved and the detection is kept."""
     if not detections.seen[i]:
         return True
-    if detections.partial is None or not detections.partial[i] or old.times.size == 0:
+    if not _partial_on_track(old, detections, i):
         return False
     moved = float(np.linalg.norm(detections.centroids[i] - old.centroids[-1]))
     return moved <= float(detections.reach[i])
@@ -253,7 +259,7 @@ def _partial_sample(old: ObjectTrack, detections: Detections, i: int) -> np.ndar
     half-spread (the centres every visible point allows). A whole view, or a first one, gives
     its centroid."""
     centroid = np.asarray(detections.centroids[i], dtype=float)
-    if detections.partial is None or not detections.partial[i] or old.times.size == 0:
+    if not _partial_on_track(old, detections, i):
         return centroid.copy()
     extent = np.asarray(detections.extents[i], dtype=float)
     half_spread = (
