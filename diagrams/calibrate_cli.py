@@ -55,7 +55,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--class-split",
         action=argparse.BooleanOptionalAction,
         default=True,
-        help="sigma per object and event class (still / moving / unseen), or per object",
+        help="sigma per object and event class (still / moving / unseen / doubtful / stale),"
+        " or per object",
     )
     parser.add_argument(
         "--sigma",

@@ -60,9 +60,10 @@ from .pss import pss_perception
 
 BLOCK = 30
 """Trajectories per seed: ten cases of each of the three scenarios."""
-TRAJECTORY_FORMAT = 3
+TRAJECTORY_FORMAT = 4
 """Layout of a saved trajectory: 2 adds the event class of every answer, 3 the class
-``unseen`` (an answer for an object not measured yet)."""
+``unseen`` (an answer for an object not measured yet), 4 the classes ``doubtful`` and
+``stale`` (:func:`~pss_drake.conformal.answer_class`)."""
 CASES_PER_SCENARIO = 10
 
 
@@ -190,7 +191,7 @@ def save_trajectory(
 def load_trajectory(path: Path) -> tuple[np.ndarray | None, np.ndarray | None, dict]:
     """``(errors, classes, meta)`` of a saved trajectory (arrays None for a failed one).
     Raises ``ValueError`` for a file of another format (older ones lack event classes, or
-    the class ``unseen``)."""
+    some of them)."""
     with np.load(path) as f:
         meta = json.loads(str(f["meta"]))
         if meta.get("format") != TRAJECTORY_FORMAT:

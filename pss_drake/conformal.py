@@ -68,6 +68,7 @@ from pss_drake.motion import (
     forecast,
     latest_sample,
     native_future_times,
+    sample_age,
 )
 from pss_drake.occupancy import Occupancy, whole_plane
 from pss_drake.scenarios.base import SceneObject
@@ -90,18 +91,25 @@ The nodes next to a disk node carry real disks (:func:`~pss_drake.motion.disk_no
 interpolated disk only moves towards the parked centre while the object is high."""
 CALIBRATION_SCHEMA = "pss-drake-calibration"
 """The ``schema`` field of a calibration file."""
-CALIBRATION_VERSION = 2
-"""The version of the calibration file layout this code reads and writes."""
+CALIBRATION_VERSION = 3
+"""The version of the calibration file layout this code reads and writes (3: the event
+classes ``doubtful`` and ``stale``)."""
 _INF = "inf"
 """+∞ in a calibration file (JSON has no infinity)."""
 SHIPPED_CALIBRATION = "calibration.json"
 """The calibration the ``pss`` method uses, package data of :mod:`pss_drake.models`, made by
 ``pss-drake calibrate --out models/calibration.json``."""
-EVENT_CLASSES = ("still", "moving", "unseen")
-"""What an answer says of an object (:func:`event_class`); a class-split index set keeps one
-sigma row per object and class (:func:`class_key`)."""
+EVENT_CLASSES = ("still", "moving", "unseen", "doubtful", "stale")
+"""What an answer says of an object, and how well what it was made from shows the object
+(:func:`event_class`, :func:`answer_class`); a class-split index set keeps one sigma row per
+object and class (:func:`class_key`)."""
 STILL_DISTANCE = 0.05
 """A displacement forecast that keeps the object within this of where it is says "still" [m]."""
+CONFIDENT_STATES = ("secure", "grounded")
+"""Attachment states of a "still" answer that is sure of it (others make it doubtful)."""
+FRESH_AGE = 0.5
+"""A still answer for an object whose latest sample is older than this at ``t_k`` is stale, s
+(out of view, or only partly in view, for that long)."""
 CLASS_SEPARATOR = "@"
 SIGMA_POOLINGS = ("index", "row")
 """How sigma pools training errors (:func:`sigma_table`): per index entry (the paper), or per
@@ -342,11 +350,33 @@ def event_class(event: ObjectEvent, measured: bool = True) -> str:
 
 
 def answer_class(prediction: EventPrediction, tracks: Tracks, object_id: str) -> str:
-    """:func:`event_class` of ``prediction``'s answer for ``object_id``, unseen when its track
-    in ``tracks`` (what the prediction was made from) has no sample at or before ``t_k``.
-    Raises ``KeyError`` for an object the prediction or the tracks lack."""
-    measured = latest_sample(tracks.get(object_id), float(prediction.t_k)) >= 0
-    return event_class(prediction.event(object_id), measured)
+    """The class of ``prediction``'s answer for ``object_id``, given ``tracks`` (what the
+    prediction was made from): :func:`event_class` (unseen when the object's track has no
+    sample at or before ``t_k``), and a still answer is further
+
+    - ``"doubtful"`` when the answer is not sure of it (an attachment state outside
+      :data:`CONFIDENT_STATES`: the world model says ``uncertain`` when something touched the
+      object in a rollout), or when some object of ``tracks`` has no sample yet (the answer
+      cannot account for what that one may do: the stack's ball rolling in unresolved);
+    - ``"stale"`` when its latest sample is more than :data:`FRESH_AGE` older than ``t_k``
+      (the object is out of view: it may have changed unseen);
+    - ``"still"`` otherwise: seen just now, untouched, with every object accounted for.
+
+    A standing stack whose ball passes it answers still, a stack the ball strikes (in the
+    rollout) doubtful, so the few hazardous answers that say "still" but fall do not set the
+    disks of every standing object. Raises ``KeyError`` for an object the prediction or the
+    tracks lack."""
+    t_k = float(prediction.t_k)
+    track = tracks.get(object_id)
+    event = prediction.event(object_id)
+    label = event_class(event, latest_sample(track, t_k) >= 0)
+    if label != "still":
+        return label
+    if event.attachment_state not in CONFIDENT_STATES or any(
+        latest_sample(other, t_k) < 0 for other in tracks.tracks
+    ):
+        return "doubtful"
+    return "stale" if sample_age(track, t_k) > FRESH_AGE else "still"
 
 
 def class_key(object_id: str, event_class: str) -> str:

@@ -19,7 +19,7 @@ from pss_drake.calibration_runs import (
     trajectory_classes,
     trajectory_errors,
 )
-from pss_drake.conformal import IndexSet, load_calibration
+from pss_drake.conformal import EVENT_CLASSES, IndexSet, load_calibration
 from pss_drake.events import EventPrediction, ObjectEvent, ObjectTrack, Tracks
 from pss_drake.mujoco_world import INTEGRATION
 from pss_drake.predictors.world_model import PRIOR_SEEDS
@@ -154,8 +154,10 @@ def test_error_entries_follow_the_occupancy():
 
 def test_answer_classes_follow_the_index_set():
     classes = trajectory_classes(_ball_and_box_records(), [BALL, BOX], INDEX)
-    # The ball is moving at 1 s; everything else (still, invalid, no answer, absent) is 0.
-    np.testing.assert_array_equal(classes, [[1, 0, 0], [0, 0, 0], [0, 0, 0]])
+    # At 1 s the ball is moving and the box, answered still but "uncertain", doubtful;
+    # everything else (invalid, no answer, absent) is filed as still.
+    moving, doubtful = EVENT_CLASSES.index("moving"), EVENT_CLASSES.index("doubtful")
+    np.testing.assert_array_equal(classes, [[moving, 0, 0], [doubtful, 0, 0], [0, 0, 0]])
 
 
 def test_a_low_object_the_answer_keeps_up_is_uncoverable():
@@ -219,7 +221,10 @@ def test_calibrate_command_end_to_end(tmp_path, capsys):
     assert figures["latency"]["stack"]["median_ms"] > 0
     errors, classes, meta = load_trajectory(trajectory_path(args.dir, 0))
     assert meta["scenario"] == "ceiling" and errors.shape == scenario_index_set("ceiling").shape
-    assert classes.shape == errors.shape[:2] and set(np.unique(classes)) <= {0, 1}
+    # The one panel is always measured, and the world model is sure of a still panel (secure
+    # or grounded): still, moving, or stale while it is out of view.
+    allowed = {EVENT_CLASSES.index(c) for c in ("still", "moving", "stale")}
+    assert classes.shape == errors.shape[:2] and set(np.unique(classes)) <= allowed
     assert meta["seed"] == CALIBRATION_SEED and meta["episode"]["sim_time"] >= 20.0
     # An answer every second from 1 s to the horizon (the index set uses 1 ... 19 s).
     assert len(meta["latencies"]) == 20

@@ -14,6 +14,7 @@ from pss_drake.conformal import (
     CALIBRATION_VERSION,
     CEILING_INDEX,
     EVENT_CLASSES,
+    FRESH_AGE,
     PARKED_CENTER,
     ROUTE_INDEX,
     SIGMA_FLOOR,
@@ -558,6 +559,56 @@ def test_event_class_of_each_kind_of_answer():
     assert event_class(still, measured=False) == "unseen"
 
 
+def test_a_still_answer_is_doubtful_or_stale_when_what_it_was_made_from_says_so():
+    rest = np.zeros((5, 4))
+    rest[:, 0] = ROWS[:, 0]
+
+    def answer(state):
+        return EventPrediction(
+            T_K,
+            (PANEL_EVENT, ObjectEvent("ball", state, "displacement", None, rest)),
+        )
+
+    assert answer_class(answer("secure"), TRACKS, "ball") == "still"
+    assert answer_class(answer("grounded"), TRACKS, "ball") == "still"
+    # The answer is not sure of it (the world model: something touched it in a rollout).
+    assert answer_class(answer("uncertain"), TRACKS, "ball") == "doubtful"
+    # Another object has no sample yet: the answer cannot account for it.
+    blind = Tracks(
+        T_K,
+        (
+            ObjectTrack(
+                "panel",
+                np.zeros(0),
+                np.zeros((0, 3)),
+                np.full(3, np.nan),
+                np.zeros(3),
+                False,
+                np.nan,
+            ),
+            TRACKS.get("ball"),
+        ),
+    )
+    assert answer_class(answer("secure"), blind, "ball") == "doubtful"
+    assert answer_class(answer("secure"), blind, "panel") == "unseen"
+    # Last seen longer ago than FRESH_AGE: stale; just within it: still.
+    for age, label in ((FRESH_AGE + 0.05, "stale"), (FRESH_AGE - 0.05, "still")):
+        ball = TRACKS.get("ball")
+        old = ObjectTrack(
+            "ball",
+            ball.times - age,
+            ball.centroids,
+            ball.extent,
+            ball.velocity,
+            False,
+            T_K - age,
+        )
+        tracks = Tracks(T_K, (TRACKS.get("panel"), old))
+        assert answer_class(answer("secure"), tracks, "ball") == label, age
+    # A moving answer stays moving whatever the tracks say.
+    assert answer_class(PREDICTION, blind, "ball") == "moving"
+
+
 def test_split_by_class_files_each_entry_under_its_answer_class():
     rng = np.random.default_rng(0)
     errors = rng.uniform(0.0, 1.0, size=(4, 2, 3, 5))
@@ -583,20 +634,14 @@ def test_split_by_class_files_each_entry_under_its_answer_class():
 
 def test_a_class_split_calibration_looks_sigma_up_under_the_answer_class():
     keys = class_keys(("panel", "ball"))
-    assert keys == (
-        "panel@still",
-        "panel@moving",
-        "panel@unseen",
-        "ball@still",
-        "ball@moving",
-        "ball@unseen",
-    )
+    assert keys == tuple(f"{o}@{c}" for o in ("panel", "ball") for c in EVENT_CLASSES)
+    assert EVENT_CLASSES == ("still", "moving", "unseen", "doubtful", "stale")
+    row = {c: keys.index(f"ball@{c}") for c in EVENT_CLASSES}
     cal = _calibration(object_ids=keys)
     assert cal.index_set.class_split and not _calibration().index_set.class_split
     s = np.array([0.5])
-    np.testing.assert_allclose(cal.rho("ball", T_K, s, "moving"), 2.0 * cal.sigma[4, 1, 1])
-    np.testing.assert_allclose(cal.rho("ball", T_K, s, "still"), 2.0 * cal.sigma[3, 1, 1])
-    np.testing.assert_allclose(cal.rho("ball", T_K, s, "unseen"), 2.0 * cal.sigma[5, 1, 1])
+    for c in EVENT_CLASSES:
+        np.testing.assert_allclose(cal.rho("ball", T_K, s, c), 2.0 * cal.sigma[row[c], 1, 1])
     with pytest.raises(CalibrationError, match="event class"):
         cal.rho("ball", T_K, s)
     # The occupancy draws the ball (moving) and the panel (a release: moving) so.
@@ -606,7 +651,7 @@ def test_a_class_split_calibration_looks_sigma_up_under_the_answer_class():
         BALL.radius
         + forecast(PREDICTION, TRACKS, [BALL], future_times=occ.times - T_K)[0].spread[at]
     )
-    np.testing.assert_allclose(occ.radii[1, at], radius + 2.0 * cal.sigma[4, 1, 1])
+    np.testing.assert_allclose(occ.radii[1, at], radius + 2.0 * cal.sigma[row["moving"], 1, 1])
     # A ball with no measured sample by t_k (drawn where it was placed) is looked up unseen.
     unseen = Tracks(
         T_K,
@@ -636,7 +681,9 @@ def test_a_class_split_calibration_looks_sigma_up_under_the_answer_class():
     occ = predicted_occupancy(PREDICTION, unseen, [PANEL, placed], cal)
     at = np.isclose(occ.times - T_K, 0.5)
     spread = forecast(PREDICTION, unseen, [placed], future_times=occ.times - T_K)[0].spread[at]
-    np.testing.assert_allclose(occ.radii[1, at], BALL.radius + spread + 2.0 * cal.sigma[5, 1, 1])
+    np.testing.assert_allclose(
+        occ.radii[1, at], BALL.radius + spread + 2.0 * cal.sigma[row["unseen"], 1, 1]
+    )
     with pytest.raises(CalibrationError, match="mixes"):
         IndexSet(("panel@still", "ball"), np.array([1.0]), np.array([0.5]))
 

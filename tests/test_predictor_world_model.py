@@ -13,6 +13,7 @@ from pss_drake.predictors.base import PredictionRequest, Predictor
 from pss_drake.predictors.world_model import (
     ReleasePrior,
     RolloutConfig,
+    WorldModelConfig,
     WorldModelPredictor,
     _poses,
     load_prior,
@@ -362,3 +363,81 @@ def test_placed_inventory_reads_the_initial_body_positions():
         assert obj.placed is not None and obj.placed[2] > 0.0
     ball = next(o for o in inventory if o.object_id == "ball")
     assert abs(ball.placed[2] - ball.size[0]) < 0.02, "the ball starts on the floor"
+    # And the nominal masses: the case's.
+    assert ball.mass == pytest.approx(case.params["ball_mass"])
+    blocks = [o.mass for o in inventory if o.object_id.startswith("block")]
+    np.testing.assert_allclose(blocks, case.params["block_masses"], rtol=1e-6)
+
+
+# -- objects at rest sleep until something touches them; the inventory's masses ---------------
+LOWER = SceneObject("lower", "lower", radius=0.26, shape="box", size=(0.3, 0.3, 0.3))
+UPPER = SceneObject("upper", "upper", radius=0.26, shape="box", size=(0.3, 0.3, 0.3))
+
+
+def _overhanging_stack(t_k=1.0, ball_velocity=None):
+    """A box resting on another with 0.12 m of its 0.3 m overhanging on -y: left to physics,
+    its centre of mass (0.03 m past the edge) tips it over. With ``ball_velocity``, a ball
+    rolls into the lower box along x."""
+    times = np.arange(t_k - 0.5, t_k + 1e-9, 0.05)
+    n = times.size
+    tracks = [
+        make_track("lower", times, np.tile([0.0, 0.0, 0.15], (n, 1)), [0.3] * 3, [0] * 3),
+        make_track("upper", times, np.tile([0.0, -0.18, 0.45], (n, 1)), [0.3] * 3, [0] * 3),
+    ]
+    inventory = [LOWER, UPPER]
+    if ball_velocity is not None:
+        v = np.asarray(ball_velocity, dtype=float)
+        path = np.array([1.0, 0.0, 0.15]) + (times - t_k)[:, None] * v
+        tracks.append(make_track("ball", times, path, [0.3] * 3, v))
+        inventory.append(SceneObject("ball", "ball", 0.15, shape="sphere", size=(0.15,)))
+    return request(t_k, "stack", tracks, inventory)
+
+
+def test_a_stack_seen_at_rest_stays_put_until_something_touches_it(predictor):
+    # The rebuilt world is not the real one (yaw, centroids): a stack standing still in the
+    # real world may stand badly in it. It does not move until touched, and the answer is
+    # sure of it.
+    still = predictor.predict(_overhanging_stack())
+    assert still.valid, still.reason
+    for object_id in ("lower", "upper"):
+        event = still.event(object_id)
+        assert np.abs(event.displacements[:, 1:]).max() < 1e-6, object_id
+        assert event.attachment_state == "secure"
+    # A ball rolling away, never near, leaves it so.
+    passing = predictor.predict(_overhanging_stack(ball_velocity=(1.0, 0.0, 0.0)))
+    assert np.abs(passing.event("upper").displacements[:, 1:]).max() < 1e-6
+    assert passing.event("upper").attachment_state == "secure"
+    assert passing.event("ball").attachment_state == "uncertain"  # it moves
+    # Left awake (nothing counts as at rest), the same start topples the upper box.
+    awake = WorldModelPredictor(config=WorldModelConfig(rollout=RolloutConfig(rest_speed=0.0)))
+    toppled = awake.predict(_overhanging_stack()).event("upper").displacements
+    assert np.linalg.norm(toppled[-1, 1:3]) > 0.1
+
+
+def test_a_struck_stack_wakes_as_a_whole(predictor):
+    struck = predictor.predict(_overhanging_stack(ball_velocity=(-2.0, 0.0, 0.0)))
+    assert struck.valid, struck.reason
+    lower = struck.event("lower").displacements
+    assert lower[-1, 1] < -0.05  # pushed along the ball's motion
+    # The whole touching group is disturbed, the box the ball never reaches too.
+    assert {struck.event(i).attachment_state for i in ("lower", "upper", "ball")} == {"uncertain"}
+
+
+def test_the_inventory_masses_set_the_rollout(predictor):
+    req = _ball_into_block()
+    block, ball = req.inventory
+
+    def pushed(block_mass):
+        inventory = (
+            dataclasses.replace(block, mass=block_mass),
+            dataclasses.replace(ball, mass=2.0),
+        )
+        answer = predictor.predict(dataclasses.replace(req, inventory=inventory))
+        assert answer.valid, answer.reason
+        return -answer.event("block").displacements[-1, 1]
+
+    light, heavy = pushed(0.3), pushed(50.0)
+    assert light > 0.3 and heavy < 0.1 and light > 3 * heavy
+    bad = (dataclasses.replace(block, mass=-1.0), ball)
+    answer = predictor.predict(dataclasses.replace(req, inventory=bad))
+    assert not answer.valid and "mass" in answer.reason

@@ -34,18 +34,22 @@ fixture then delays the robot until then, and a fixture loaded for a different t
 scene) would need its own prior.
 
 *Stack / dominoes*: a MuJoCo model is rebuilt from the inventory (boxes and spheres with
-their sizes; masses from the volume and a nominal density per shape, since the inventory
-gives none) placed at the tracked centroids, upright with yaw 0 (the measured extent is a
-partial, world-axis spread, which cannot give the sign of a yaw, so none is estimated; a box
-too low to stand lies in the resting orientation that fits its centre's height), and
-objects that rest within ``snap_tolerance`` of the floor or of an object below are set onto
-it (tracking noise would otherwise start them interpenetrating or dropping). It is rolled out
-for 2.5 s from the tracked velocities (a sphere on the floor rolls without slipping) under
-``n_hypotheses`` sampled hypotheses (per-object mass factors, one friction coefficient,
-per-object speed and heading perturbations; the generator is seeded from ``t_k``, so the same
-request gets the same answer), and each object's answer is the mean displacement of its body
-at dt = 0.5 ... 2.5 s. An object whose latest sample is older than ``t_k`` (pipeline lag,
-or out of view) starts where the forecast will put it at ``t_k``
+their sizes and the inventory's nominal masses, or the volume times a nominal density per
+shape where it gives none) placed at the tracked centroids, upright with yaw 0 (the
+measured extent is a partial, world-axis spread, which cannot give the sign of a yaw, so
+none is estimated; a box too low to stand lies in the resting orientation that fits its
+centre's height), and objects that rest within ``snap_tolerance`` of the floor or of an
+object below are set onto it (tracking noise would otherwise start them interpenetrating or
+dropping). Objects at rest (tracked slower than ``rest_speed``, or not seen yet) start
+asleep, group by touching group, and keep their pose until something awake touches them:
+the rebuilt stack only approximates the real one, and left awake it swayed by itself, which
+made every standing stack "moving". It is rolled out for 2.5 s from the tracked velocities
+(a sphere on the floor rolls without slipping) under ``n_hypotheses`` sampled hypotheses
+(per-object mass factors, one friction coefficient, per-object speed and heading
+perturbations; the generator is seeded from ``t_k``, so the same request gets the same
+answer), and each object's answer is the mean displacement of its body at dt = 0.5 ... 2.5
+s. An object whose latest sample is older than ``t_k`` (pipeline lag, or out of view)
+starts where the forecast will put it at ``t_k``
 (:func:`~pss_drake.motion.reference_centre`: carried on at its measured planar velocity).
 
 Anything unusable (an object without a track, never seen, a NaN centroid or velocity, an
@@ -237,10 +241,11 @@ class RolloutConfig:
     """Physics step, s (the route scenes' own)."""
     box_density: float = 300.0
     sphere_density: float = 1500.0
-    """Nominal densities, kg/m^3, when the inventory gives no mass: light boxes and slabs,
-    denser balls (the scenes' balls are 5-8x denser than what they strike)."""
+    """Nominal densities, kg/m^3, for an object the inventory gives no mass of: light boxes
+    and slabs, denser balls. A poor guess where a light sphere rests on light boxes (the
+    stack's target is 1/50 of this), which is why the inventory's masses are used when given."""
     mass_log_sigma: float = 0.4
-    """Per-object mass factor ``exp(N(0, this))``."""
+    """Per-object mass factor ``exp(N(0, this))`` about the nominal mass."""
     friction: tuple[float, float] = (0.3, 0.9)
     """Sliding friction of every geom ~ U(range), per hypothesis."""
     speed_sigma: float = 0.1
@@ -251,6 +256,11 @@ class RolloutConfig:
     """An object whose bottom is within this of a support below is set onto it, m."""
     snap_speed: float = 0.2
     """... if it moves vertically slower than this, m/s."""
+    rest_speed: float = 0.1
+    """An object tracked slower than this (or not seen yet, at its placed centre) is at rest:
+    it starts asleep (MuJoCo sleeping) and stays where it is until something awake touches
+    it, m/s. The rebuilt world only approximates the real one (upright at yaw 0 at partial-view
+    centroids), so a standing stack left awake in it may sway or topple by itself."""
     seed: int = 0x5EED
     """Mixed with ``t_k`` to seed the hypotheses."""
     motion: MotionConfig = field(default_factory=MotionConfig)
@@ -515,24 +525,61 @@ def _poses(
     return out, quats
 
 
-def _build_model(inventory: Sequence[SceneObject], cfg: RolloutConfig) -> mujoco.MjModel:
+def _build_model(
+    inventory: Sequence[SceneObject], centres: np.ndarray, quats: np.ndarray, cfg: RolloutConfig
+) -> mujoco.MjModel:
+    """The rebuilt world, each object at its start pose (``centres``, ``quats``), with
+    sleeping enabled (:func:`_sleep_at_rest`)."""
     spec = mujoco.MjSpec()
     spec.option.timestep = cfg.timestep
     spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
     spec.option.impratio = 100.0
+    spec.option.enableflags |= mujoco.mjtEnableBit.mjENBL_SLEEP
     spec.worldbody.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 0.05])
-    for obj in inventory:
+    for i, obj in enumerate(inventory):
         half = _half_extents(obj)
-        body = spec.worldbody.add_body(name=obj.object_id)
+        body = spec.worldbody.add_body(
+            name=obj.object_id, pos=centres[i].tolist(), quat=quats[i].tolist()
+        )
         body.add_freejoint()
         sphere = obj.shape == "sphere"
         density = cfg.sphere_density if sphere else cfg.box_density
+        if obj.mass is not None and not (np.isfinite(obj.mass) and obj.mass > 0.0):
+            raise PredictionFailure(f"{obj.object_id}: the inventory's mass {obj.mass} is not > 0")
         body.add_geom(
             type=mujoco.mjtGeom.mjGEOM_SPHERE if sphere else mujoco.mjtGeom.mjGEOM_BOX,
             size=[half[0], 0.0, 0.0] if sphere else half.tolist(),
-            mass=density * _volume(obj),
+            mass=obj.mass if obj.mass is not None else density * _volume(obj),
         )
     return spec.compile()
+
+
+def _sleep_at_rest(
+    model: mujoco.MjModel, data: mujoco.MjData, bodies: np.ndarray, at_rest: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Start asleep every group of touching objects (at the start pose) that are all
+    ``at_rest``. Returns which objects sleep, and each object's group (a label per object).
+    A sleeping object keeps its pose until an awake body touches it. A group that touches a
+    moving object stays awake: MuJoCo would refuse to put it to sleep."""
+    mujoco.mj_resetData(model, data)
+    mujoco.mj_forward(model, data)
+    index = {int(b): i for i, b in enumerate(bodies)}
+    group = list(range(len(bodies)))
+
+    def root(i: int) -> int:
+        while group[i] != i:
+            i = group[i]
+        return i
+
+    for contact in data.contact[: data.ncon]:
+        a = index.get(int(model.geom_bodyid[contact.geom1]))
+        b = index.get(int(model.geom_bodyid[contact.geom2]))
+        if a is not None and b is not None:
+            group[root(a)] = root(b)
+    roots = np.array([root(i) for i in range(len(bodies))])
+    asleep = np.array([bool(np.all(at_rest[roots == r])) for r in roots])
+    model.tree_sleep_policy[model.body_treeid[bodies[asleep]]] = mujoco.mjtSleepPolicy.mjSLEEP_INIT
+    return asleep, roots
 
 
 def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dict]:
@@ -549,9 +596,11 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
         ]
     )
     centres, quats = _poses(inventory, seen.copy(), velocities, cfg)
-    model = _build_model(inventory, cfg)
+    model = _build_model(inventory, centres, quats, cfg)
     data = mujoco.MjData(model)
     bodies = np.array([model.body(obj.object_id).id for obj in inventory])
+    at_rest = np.linalg.norm(velocities, axis=1) < cfg.rest_speed
+    at_rest, groups = _sleep_at_rest(model, data, bodies, at_rest)
     mass0 = model.body_mass.copy()
     inertia0 = model.body_inertia.copy()
     n = len(inventory)
@@ -562,6 +611,8 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
     radius = np.array([o.size[0] if o.shape == "sphere" else 0.0 for o in inventory])
     on_floor = (radius > 0) & (np.abs(centres[:, 2] - radius) <= cfg.snap_tolerance)
     total = np.zeros((len(knots), n, 3))
+    trees = model.body_treeid[bodies]
+    woken = ~at_rest  # an object awake at some point of some rollout
     for _ in range(cfg.n_hypotheses):
         factor = np.exp(rng.normal(0.0, cfg.mass_log_sigma, size=n))
         model.body_mass[:] = mass0
@@ -576,17 +627,21 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
         v[:, 0] = c * velocities[:, 0] - s * velocities[:, 1]
         v[:, 1] = s * velocities[:, 0] + c * velocities[:, 1]
         v *= speed[:, None]
-        mujoco.mj_resetData(model, data)
-        qpos = data.qpos.reshape(n, 7)
+        v[at_rest] = 0.0
+        mujoco.mj_resetData(model, data)  # every object at its start pose (the model's)
         qvel = data.qvel.reshape(n, 6)
-        qpos[:, :3] = centres
-        qpos[:, 3:] = quats
         qvel[:, :3] = v
         qvel[on_floor, 3] = -v[on_floor, 1] / radius[on_floor]
         qvel[on_floor, 4] = v[on_floor, 0] / radius[on_floor]
         for k, nstep in enumerate(steps):
-            mujoco.mj_step(model, data, nstep=int(nstep))
+            # In chunks no longer than a woken tree must stay awake, so no wake is missed.
+            for chunk in np.diff(np.append(np.arange(0, nstep, mujoco.mjMINAWAKE), nstep)):
+                mujoco.mj_step(model, data, nstep=int(chunk))
+                woken |= data.tree_awake[trees].astype(bool)
             total[k] += data.xpos[bodies] - seen
+    # A group is disturbed as a whole: a stack struck at its base is struck, even where MuJoCo
+    # leaves its top asleep.
+    woken = np.array([woken[groups == g].any() for g in groups])
     mean = total / cfg.n_hypotheses
     if not np.all(np.isfinite(mean)):
         raise PredictionFailure("the rollout diverged (non-finite positions)")
@@ -594,7 +649,8 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
     return [
         {
             "id": obj.object_id,
-            "attachment_state": "uncertain",
+            # Secure: asleep through every rollout, nothing reached it.
+            "attachment_state": "uncertain" if woken[i] else "secure",
             "displacements": np.column_stack([dt, mean[:, i]]).round(4).tolist(),
             "motion": f"mean of {cfg.n_hypotheses} MuJoCo rollouts",
         }

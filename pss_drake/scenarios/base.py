@@ -93,6 +93,9 @@ class SceneObject:
     placed: tuple[float, float, float] | None = None
     """Where the object was placed when the scene began (the inventory's centre, m), or
     None. A predictor may take an object it has not seen yet to be there, at rest."""
+    mass: float | None = None
+    """Nominal mass, kg, or None: what the inventory knows of the object (an empty cardboard
+    box, a stone ball), a static property like its shape and size, not hidden state."""
 
 
 @dataclass
@@ -132,11 +135,16 @@ class ScenarioScene:
 def placed_inventory(
     model: mujoco.MjModel, objects: Sequence[SceneObject]
 ) -> tuple[SceneObject, ...]:
-    """The inventory with every object's ``placed`` centre: its body's position in the
-    model's initial configuration (``qpos0``)."""
+    """The inventory as the scene begins: every object's ``placed`` centre (its body's
+    position in the model's initial configuration, ``qpos0``) and its nominal ``mass`` (the
+    body's)."""
     data = mujoco.MjData(model)
     mujoco.mj_kinematics(model, data)
     return tuple(
-        replace(o, placed=tuple(float(v) for v in data.xpos[model.body(o.body).id]))
+        replace(
+            o,
+            placed=tuple(float(v) for v in data.xpos[model.body(o.body).id]),
+            mass=float(model.body_mass[model.body(o.body).id]),
+        )
         for o in objects
     )
