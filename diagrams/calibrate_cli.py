@@ -62,7 +62,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--sigma",
         choices=SIGMA_POOLINGS,
         default="row",
-        help="sigma per index-set row over all its times (default), or per index entry (paper)",
+        help="sigma per index-set row over all its times (default), per index entry (paper),"
+        " or per row and observation time",
     )
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
 

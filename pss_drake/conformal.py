@@ -111,9 +111,10 @@ FRESH_AGE = 0.5
 """A still answer for an object whose latest sample is older than this at ``t_k`` is stale, s
 (out of view, or only partly in view, for that long)."""
 CLASS_SEPARATOR = "@"
-SIGMA_POOLINGS = ("index", "row")
-"""How sigma pools training errors (:func:`sigma_table`): per index entry (the paper), or per
-row of the index set (object, or object and event class) over all its times."""
+SIGMA_POOLINGS = ("index", "row", "observation")
+"""How sigma pools training errors (:func:`sigma_table`): per index entry (the paper), per
+row of the index set (object, or object and event class) over all its times, or per row and
+observation time over the future times."""
 
 
 class CalibrationError(ValueError):
@@ -472,7 +473,10 @@ def sigma_table(
     ``pooling`` (:data:`SIGMA_POOLINGS`): ``"index"`` (the paper) takes the largest at each
     index entry; ``"row"`` the largest over all entries of the entry's row (an object, or an
     object and event class), the same for all its observation and future times (a row
-    without any finite training entry gets the largest of the other rows).
+    without any finite training entry gets the largest of the other rows);
+    ``"observation"`` the largest over the future times of the entry's row and observation
+    time (an observation time without any gets the row's largest, a row without any the
+    largest of the other rows).
 
     ``train_errors`` (N_train, *index_shape) [m]. Non-finite entries (missing predictions) are
     left out. ``mask`` (:attr:`IndexSet.mask`) marks the (t_k, s) in the set; an entry outside
@@ -499,7 +503,7 @@ def sigma_table(
             f"{n_bad} index entries have no finite training error (every training trajectory "
             "missed them); add training trajectories or shrink the index set"
         )
-    if pooling == "row":
+    if pooling in ("row", "observation"):
         inside_row = inside if inside is not None else np.ones(errors.shape[1:], dtype=bool)
         rows = np.where(finite & inside_row[None], errors, -np.inf)
         largest = rows.reshape(errors.shape[0], errors.shape[1], -1).max(axis=(0, 2))
@@ -511,6 +515,18 @@ def sigma_table(
         # the largest sigma of any row, a conservative extension.
         largest = np.where(np.isfinite(largest), largest, largest[np.isfinite(largest)].max())
         shape = (errors.shape[1],) + (1,) * (errors.ndim - 2)
+        if pooling == "observation":
+            if errors.ndim != 4:
+                raise CalibrationError(
+                    "observation pooling needs (N, object, observation, future) errors, got"
+                    f" {errors.shape}"
+                )
+            # Per row and observation time; an observation time without any: the row's.
+            per_obs = rows.max(axis=(0, 3))
+            per_obs = np.where(np.isfinite(per_obs), per_obs, largest[:, None])
+            return np.broadcast_to(
+                np.maximum(per_obs, SIGMA_FLOOR)[..., None], errors.shape[1:]
+            ).copy()
         return np.broadcast_to(
             np.maximum(largest, SIGMA_FLOOR).reshape(shape), errors.shape[1:]
         ).copy()

@@ -706,3 +706,25 @@ def test_row_pooled_sigma_is_each_rows_largest_training_error():
         sigma_table(train, mask, pooling="entry")
     with pytest.raises(CalibrationError, match="no index-set row"):
         sigma_table(np.full((2, 1, 1, 1), np.nan), np.ones((1, 1), bool), pooling="row")
+
+
+def test_observation_pooled_sigma_is_the_largest_over_each_rows_future_times():
+    rng = np.random.default_rng(6)
+    train = rng.uniform(0.0, 1.0, size=(6, 3, 4, 5))
+    train[2, 0, 1, 1] = np.inf  # a missing prediction is no training error
+    train[:, 1, 2] = np.nan  # an observation time without entries in row 1
+    train[:, 2] = np.nan  # a row no training trajectory has an entry of
+    mask = np.ones((4, 5), dtype=bool)
+    mask[3, 4] = False
+    train[0, 0, 3, 4] = 50.0  # outside the set: ignored
+    sigma = sigma_table(train, mask, pooling="observation")
+    row = sigma_table(train, mask, pooling="row")
+    for j, o in np.ndindex(2, 4):
+        entries = np.where(np.isfinite(train[:, j, o]) & mask[o][None], train[:, j, o], -np.inf)
+        expected = entries.max() if np.isfinite(entries.max()) else row[j, o, 0]
+        np.testing.assert_allclose(sigma[j, o], max(expected, SIGMA_FLOOR))
+    np.testing.assert_allclose(sigma[1, 2], row[1, 2])  # the row's largest
+    np.testing.assert_allclose(sigma[2], row[2])  # the other rows' largest
+    assert np.all(sigma <= row + 1e-12)
+    with pytest.raises(CalibrationError, match="observation pooling"):
+        sigma_table(np.ones((2, 3, 4)), pooling="observation")
