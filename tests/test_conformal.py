@@ -65,6 +65,12 @@ def _track(object_id, center, velocity=(0.0, 0.0, 0.0), extent=(1.16, 0.46, 0.07
     )
 
 
+def _never_seen(object_id):
+    return ObjectTrack(
+        object_id, np.zeros(0), np.zeros((0, 3)), np.full(3, np.nan), np.zeros(3), False, np.nan
+    )
+
+
 TRACKS = Tracks(
     T_K,
     (
@@ -577,15 +583,7 @@ def test_a_still_answer_is_doubtful_or_stale_when_what_it_was_made_from_says_so(
     blind = Tracks(
         T_K,
         (
-            ObjectTrack(
-                "panel",
-                np.zeros(0),
-                np.zeros((0, 3)),
-                np.full(3, np.nan),
-                np.zeros(3),
-                False,
-                np.nan,
-            ),
+            _never_seen("panel"),
             TRACKS.get("ball"),
         ),
     )
@@ -657,15 +655,7 @@ def test_a_class_split_calibration_looks_sigma_up_under_the_answer_class():
         T_K,
         (
             TRACKS.get("panel"),
-            ObjectTrack(
-                "ball",
-                np.zeros(0),
-                np.zeros((0, 3)),
-                np.full(3, np.nan),
-                np.zeros(3),
-                False,
-                np.nan,
-            ),
+            _never_seen("ball"),
         ),
     )
     placed = SceneObject(

@@ -43,12 +43,13 @@ object below are set onto it (tracking noise would otherwise start them interpen
 dropping). Objects at rest (tracked slower than ``rest_speed``, or not seen yet) start
 asleep, group by touching group, and keep their pose until something awake touches them:
 the rebuilt stack only approximates the real one, and left awake it swayed by itself, which
-made every standing stack "moving". It is rolled out for 2.5 s from the tracked velocities
-(a sphere on the floor rolls without slipping) under ``n_hypotheses`` sampled hypotheses
-(per-object mass factors, one friction coefficient, per-object speed and heading
-perturbations; the generator is seeded from ``t_k``, so the same request gets the same
-answer), and each object's answer is the mean displacement of its body at dt = 0.5 ... 2.5
-s. An object whose latest sample is older than ``t_k`` (pipeline lag, or out of view)
+made every standing stack "moving"; an object no rollout woke is answered ``secure``, any
+other ``uncertain`` (a group is woken as a whole). It is rolled out for 2.5 s from the
+tracked velocities (a sphere on the floor rolls without slipping) under ``n_hypotheses``
+sampled hypotheses (per-object mass factors, one friction coefficient, per-object speed and
+heading perturbations; the generator is seeded from ``t_k``, so the same request gets the
+same answer), and each object's answer is the mean displacement of its body at dt = 0.5 ...
+2.5 s. An object whose latest sample is older than ``t_k`` (pipeline lag, or out of view)
 starts where the forecast will put it at ``t_k``
 (:func:`~pss_drake.motion.reference_centre`: carried on at its measured planar velocity).
 
