@@ -11,7 +11,14 @@ from pathlib import Path
 import numpy as np
 
 from pss_drake.calibration_runs import CALIBRATION_SEED
-from pss_drake.conformal import DELTA, N_CAL, SIGMA_POOLINGS, load_calibration, save_calibration
+from pss_drake.conformal import (
+    DELTA,
+    N_CAL,
+    QUANTILES,
+    SIGMA_POOLINGS,
+    load_calibration,
+    save_calibration,
+)
 
 from .calibration import (
     calibration_from_runs,
@@ -64,6 +71,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="row",
         help="sigma per index-set row over all its times (default), per index entry (paper),"
         " or per row and observation time",
+    )
+    parser.add_argument(
+        "--quantile",
+        choices=QUANTILES,
+        default="part",
+        help="a q_hat per scenario from its own scores (default; coverage holds scenario by"
+        " scenario), or one joint q_hat of all the scores",
     )
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
 
@@ -119,11 +133,14 @@ def main(args: argparse.Namespace) -> int:
             delta=args.delta,
             class_split=args.class_split,
             pooling=args.sigma,
+            quantile=args.quantile,
         )
         out = save_calibration(args.out or args.dir / "calibration.json", calibration)
     figures = {
         "calibration": str(out),
         "q_hat": calibration.q_hat,
+        "quantile": calibration.quantile,
+        "q_hat_per_part": calibration.q_hats,
         "n_cal": calibration.n_cal,
         "n_train": dict(calibration.n_train),
         "delta": calibration.delta,
@@ -147,15 +164,19 @@ def main(args: argparse.Namespace) -> int:
         print(json.dumps(figures, indent=2))
         return 0
     q = calibration.q_hat
+    kind = "the largest scenario's" if calibration.quantile == "part" else "joint"
     print(f"calibration: {out}")
     print(
-        f"q_hat = {q:.3f} (delta {calibration.delta}, N_cal {calibration.n_cal}, "
+        f"q_hat = {q:.3f} ({kind}; delta {calibration.delta}, N_cal {calibration.n_cal}, "
         f"N_train {sum(calibration.n_train.values())})"
         if math.isfinite(q)
         else "q_hat = inf: too few calibration trajectories or too many uncovered"
     )
     for k, v in figures["scores_per_part"].items():
-        print(f"  {k:9s} {v['n']:4d} scores, median {v['median']}, infinite {v['infinite']}")
+        print(
+            f"  {k:9s} {v['n']:4d} scores, q_hat {calibration.q_hats[k]:.3f}, median"
+            f" {v['median']}, infinite {v['infinite']}"
+        )
     for k, v in figures["latency"].items():
         print(
             f"  predictor latency {k:9s} median {v['median_ms']:.1f} ms, "

@@ -44,8 +44,11 @@ from pss_drake.calibration_runs import (
 )
 from pss_drake.conformal import (
     DELTA,
+    CalibrationError,
     CalibrationSet,
+    Coverage,
     calibrate_set,
+    clopper_pearson,
     coverage_of_scores,
     scores,
     split_by_class,
@@ -288,6 +291,7 @@ def calibration_from_runs(
     delta: float = DELTA,
     class_split: bool = True,
     pooling: str = "row",
+    quantile: str = "part",
 ) -> CalibrationSet:
     """The calibration set of trajectories ``0 … n_train - 1`` (sigma) and ``n_train …
     n_train + n_cal - 1`` (scores, q_hat) saved in ``directory``.
@@ -316,9 +320,12 @@ def calibration_from_runs(
         "split": "by whole trajectory: the first n_train of the stream train sigma, the next "
         "n_cal give the scores",
         "command": f"pss-drake calibrate --n-train {n_train} --n-cal {n_cal} --seed {seed0} "
-        f"--sigma {pooling} " + ("--class-split" if class_split else "--no-class-split"),
+        f"--sigma {pooling} --quantile {quantile} "
+        + ("--class-split" if class_split else "--no-class-split"),
     }
-    return calibrate_set(train, cal, index_sets, delta=delta, settings=settings, pooling=pooling)
+    return calibrate_set(
+        train, cal, index_sets, delta=delta, settings=settings, pooling=pooling, quantile=quantile
+    )
 
 
 @dataclass(frozen=True)
@@ -330,18 +337,23 @@ class CoverageReport:
 def held_out_coverage(
     directory: Path, calibration: CalibrationSet, indices: Iterable[int], confidence=0.95
 ) -> CoverageReport:
-    """Empirical joint coverage of held-out trajectories ``indices`` (score ≤ q_hat)."""
+    """Empirical joint coverage of held-out trajectories ``indices`` (score ≤ its part's
+    q_hat), per scenario and over all of them."""
     split = {calibration.part(s).index_set.class_split for s in calibration.parts}
     if len(split) != 1:
         raise ValueError("a calibration set with both class-split and plain parts")
     test, _ = _gather(directory, indices, split.pop())
-    per, all_scores = {}, []
+    per = {}
     for s, errors in test.items():
         if errors.shape[0] == 0:
             continue
         part = calibration.part(s)
-        r = scores(errors, part.sigma, part.index_set.mask)
-        per[s] = coverage_of_scores(r, calibration.q_hat, confidence)
-        all_scores.append(r)
-    overall = coverage_of_scores(np.concatenate(all_scores), calibration.q_hat, confidence)
+        # Each against its own part's q_hat (the joint one for a joint calibration).
+        per[s] = coverage_of_scores(
+            scores(errors, part.sigma, part.index_set.mask), part.q_hat, confidence
+        )
+    n, k = sum(c.n for c in per.values()), sum(c.covered for c in per.values())
+    if n == 0:
+        raise CalibrationError("held-out coverage needs at least one test trajectory")
+    overall = Coverage(n, k, k / n, *clopper_pearson(k, n, confidence), confidence)
     return CoverageReport(overall, per)

@@ -36,11 +36,13 @@ class of the answer it draws.
   prediction (:func:`predicted_occupancy`); an invalid or missing prediction, or
   ``q_hat = ∞``, is the whole plane.
 
-A :class:`CalibrationSet` calibrates several index sets (one per scenario) with one joint
-``q_hat``: each trajectory belongs to one part and scores on its part's index set, and the
-scores of all parts give the quantile, so the guarantee holds over the mixture of scenarios
-the trajectories were drawn from. :meth:`CalibrationSet.part` is one scenario's
-:class:`Calibration`. A set is saved as a versioned JSON file (:func:`save_calibration`,
+A :class:`CalibrationSet` calibrates several index sets (one per scenario): each trajectory
+belongs to one part and scores on its part's index set. With ``quantile="part"`` (what
+``pss-drake calibrate`` ships) each part's scores give its own ``q_hat``, so the guarantee
+holds scenario by scenario (split conformal within each scenario); with ``"joint"`` the
+scores of all parts give one quantile, and the guarantee holds over the mixture of scenarios
+the trajectories were drawn from (a hard scenario then spends the δ of the others).
+:meth:`CalibrationSet.part` is one scenario's :class:`Calibration`. A set is saved as a versioned JSON file (:func:`save_calibration`,
 :func:`load_calibration`).
 """
 
@@ -93,7 +95,7 @@ CALIBRATION_SCHEMA = "pss-drake-calibration"
 """The ``schema`` field of a calibration file."""
 CALIBRATION_VERSION = 3
 """The version of the calibration file layout this code reads and writes (3: the event
-classes ``doubtful`` and ``stale``)."""
+classes ``doubtful`` and ``stale``, and the ``quantile``: joint or per part)."""
 _INF = "inf"
 """+∞ in a calibration file (JSON has no infinity)."""
 SHIPPED_CALIBRATION = "calibration.json"
@@ -111,6 +113,8 @@ FRESH_AGE = 0.5
 """A still answer for an object whose latest sample is older than this at ``t_k`` is stale, s
 (out of view, or only partly in view, for that long)."""
 CLASS_SEPARATOR = "@"
+QUANTILES = ("joint", "part")
+"""One q_hat of all the parts' scores, or one per part (:class:`CalibrationSet`)."""
 SIGMA_POOLINGS = ("index", "row", "observation")
 """How sigma pools training errors (:func:`sigma_table`): per index entry (the paper), per
 row of the index set (object, or object and event class) over all its times, or per row and
@@ -736,11 +740,18 @@ def calibrate(
 
 @dataclass(frozen=True, eq=False)
 class CalibrationSet:
-    """Several index sets (``parts``, e.g. one per scenario) calibrated with one joint q_hat.
+    """Several index sets (``parts``, e.g. one per scenario), calibrated with one joint q_hat
+    or with a q_hat per part.
 
     - ``index_sets`` / ``sigma``: per part its :class:`IndexSet` and sigma table [m].
     - ``scores``: per part the scores of its calibration trajectories (each trajectory
-      belongs to one part); the joint list of all of them gives ``q_hat``.
+      belongs to one part).
+    - ``quantile`` (:data:`QUANTILES`): ``"joint"``, one q_hat of all the scores (coverage
+      over the mixture of parts the trajectories were drawn from); ``"part"``, each part's
+      q_hat from its own scores (split conformal within each part, Mondrian by part: the
+      coverage holds part by part, so a hard part does not spend the others' δ).
+    - ``q_hat``: the joint q_hat, or with ``quantile="part"`` the largest part's
+      (:attr:`q_hats` has each part's).
     - ``n_train``: per part the training trajectories its sigma came from.
     """
 
@@ -752,6 +763,7 @@ class CalibrationSet:
     n_train: Mapping[str, int]
     settings: Mapping[str, Any] = field(default_factory=dict)
     created: Mapping[str, Any] = field(default_factory=dict)
+    quantile: str = "joint"
 
     def __post_init__(self) -> None:
         names = tuple(self.index_sets)
@@ -762,18 +774,27 @@ class CalibrationSet:
                 raise CalibrationError(f"{what} has parts {tuple(table)}, the index sets {names}")
         if set(self.n_train) != set(names):
             raise CalibrationError(f"n_train has parts {tuple(self.n_train)}, expected {names}")
+        if self.quantile not in QUANTILES:
+            raise CalibrationError(f"unknown quantile {self.quantile!r}; choose from {QUANTILES}")
+        joint = self.quantile == "joint"
         parts = {}
         for name in names:
-            # Validates each part's sigma, scores and q_hat against the joint scores.
+            # Validates each part's sigma, scores and q_hat (joint: against all the scores).
+            r = self.all_scores() if joint else np.asarray(self.scores[name], dtype=float)
             parts[name] = Calibration(
                 index_set=self.index_sets[name],
                 sigma=self.sigma[name],
-                scores=self.all_scores(),
-                q_hat=self.q_hat,
+                scores=r,
+                q_hat=self.q_hat if joint else q_hat(r, self.delta),
                 delta=self.delta,
                 n_train=int(self.n_train[name]),
                 settings={**self.settings, "part": name},
                 created=self.created,
+            )
+        largest = max(p.q_hat for p in parts.values())
+        if not joint and float(self.q_hat) != largest:
+            raise CalibrationError(
+                f"q_hat {self.q_hat} is not the largest part q_hat ({largest}) of the scores"
             )
         object.__setattr__(self, "_parts", parts)
         object.__setattr__(self, "q_hat", float(self.q_hat))
@@ -790,8 +811,14 @@ class CalibrationSet:
     def n_cal(self) -> int:
         return self.all_scores().size
 
+    @property
+    def q_hats(self) -> dict[str, float]:
+        """Each part's q_hat (all the same, ``q_hat``, for a joint calibration)."""
+        return {name: self._parts[name].q_hat for name in self.parts}
+
     def part(self, name: str) -> Calibration:
-        """One part's :class:`Calibration` (its sigma, the joint scores and q_hat)."""
+        """One part's :class:`Calibration`: its sigma, and the joint scores and q_hat or, with
+        ``quantile="part"``, its own."""
         if name not in self._parts:
             raise CalibrationError(f"no calibrated part {name!r}; the set has {self.parts}")
         return self._parts[name]
@@ -805,10 +832,11 @@ def calibrate_set(
     delta: float = DELTA,
     settings: Mapping[str, Any] | None = None,
     pooling: str = "index",
+    quantile: str = "joint",
 ) -> CalibrationSet:
     """sigma per part from its training errors (:func:`sigma_table` with ``pooling``), the
     scores of each part's calibration trajectories on its own index set, and one q_hat of
-    all the scores.
+    all the scores or, with ``quantile="part"``, one per part (:class:`CalibrationSet`).
 
     ``train_errors[name]`` (N_train_k, *index_sets[name].shape), ``cal_errors[name]``
     (N_cal_k, …) [m]; a part may have no calibration trajectories (an empty array)."""
@@ -821,16 +849,22 @@ def calibrate_set(
         cal = np.asarray(cal_errors[name], dtype=float).reshape(-1, *index_set.shape)
         r[name] = scores(cal, sigma[name], index_set.mask)
         n_train[name] = train.shape[0]
-    joint = np.concatenate(list(r.values()))
+    if quantile not in QUANTILES:
+        raise CalibrationError(f"unknown quantile {quantile!r}; choose from {QUANTILES}")
+    if quantile == "joint":
+        q = q_hat(np.concatenate(list(r.values())), delta)
+    else:
+        q = max(q_hat(part, delta) for part in r.values())
     return CalibrationSet(
         index_sets=dict(index_sets),
         sigma=sigma,
         scores=r,
-        q_hat=q_hat(joint, delta),
+        q_hat=q,
         delta=delta,
         n_train=n_train,
-        settings={"sigma_pooling": pooling, **dict(settings or {})},
+        settings={"sigma_pooling": pooling, "quantile": quantile, **dict(settings or {})},
         created=_creation_info(),
+        quantile=quantile,
     )
 
 
@@ -847,6 +881,7 @@ def as_set(cal: Calibration | CalibrationSet, name: str = "default") -> Calibrat
         n_train={name: cal.n_train},
         settings=dict(cal.settings),
         created=dict(cal.created),
+        quantile="joint",
     )
 
 
@@ -872,6 +907,7 @@ def calibration_to_dict(cal: Calibration | CalibrationSet) -> dict[str, Any]:
         "settings": dict(cal.settings),
         "delta": cal.delta,
         "n_cal": cal.n_cal,
+        "quantile": cal.quantile,
         "q_hat": _encode(cal.q_hat),
         "parts": {
             name: {
@@ -933,7 +969,7 @@ def calibration_from_dict(raw: Any, source: str = "calibration") -> CalibrationS
             f"{source}: calibration file version {raw.get('version')!r}, this code reads "
             f"version {CALIBRATION_VERSION}; {redo}"
         )
-    required = ("created", "settings", "delta", "n_cal", "q_hat", "parts")
+    required = ("created", "settings", "delta", "n_cal", "quantile", "q_hat", "parts")
     missing = [k for k in required if k not in raw]
     if missing:
         raise CalibrationError(f"{source}: missing fields {missing}; {redo}")
@@ -957,6 +993,7 @@ def calibration_from_dict(raw: Any, source: str = "calibration") -> CalibrationS
             n_train=n_train,
             settings=raw["settings"],
             created=raw["created"],
+            quantile=raw["quantile"],
         )
     except CalibrationError as error:
         raise CalibrationError(f"{source}: {error}; {redo}") from None

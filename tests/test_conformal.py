@@ -363,6 +363,39 @@ def test_calibration_set_has_one_joint_q_hat_over_its_parts(tmp_path):
     assert loaded.q_hat == cal.q_hat and loaded.n_train == {"ceiling": 30, "route": 30}
 
 
+def test_a_calibration_set_may_take_a_q_hat_per_part(tmp_path):
+    rng = np.random.default_rng(6)
+    easy = IndexSet(("panel",), np.array([1.0, 2.0]), np.array([0.5, 1.0]))
+    hard = IndexSet(("ball",), np.array([1.0]), np.array([0.5, 1.0]))
+    train = {"easy": _rayleigh(rng, np.full(easy.shape, 0.3), 30)}
+    train["hard"] = _rayleigh(rng, np.full(hard.shape, 0.1), 30)
+    # The hard part's calibration trajectories err three times as much as its training ones.
+    cal_errors = {"easy": _rayleigh(rng, np.full(easy.shape, 0.3), 40)}
+    cal_errors["hard"] = _rayleigh(rng, np.full(hard.shape, 0.3), 40)
+    parts = {"easy": easy, "hard": hard}
+    joint = calibrate_set(train, cal_errors, parts, delta=0.1)
+    mondrian = calibrate_set(train, cal_errors, parts, delta=0.1, quantile="part")
+    assert joint.quantile == "joint" and set(joint.q_hats.values()) == {joint.q_hat}
+    for name in parts:
+        own = q_hat(mondrian.scores[name], 0.1)
+        assert mondrian.q_hats[name] == own and mondrian.part(name).q_hat == own
+        np.testing.assert_array_equal(mondrian.part(name).scores, mondrian.scores[name])
+    assert mondrian.q_hat == max(mondrian.q_hats.values()) == mondrian.q_hats["hard"]
+    # The easy part no longer pays for the hard one, and the hard one covers its own scores.
+    assert mondrian.q_hats["easy"] < joint.q_hat < mondrian.q_hats["hard"]
+    assert mondrian.settings["quantile"] == "part"
+    loaded = load_calibration(save_calibration(tmp_path / "mondrian.json", mondrian))
+    assert loaded.quantile == "part" and loaded.q_hats == mondrian.q_hats
+    # A stored q_hat that is not the largest part's is refused.
+    raw = calibration_to_dict(mondrian)
+    raw["q_hat"] = mondrian.q_hats["easy"]
+    (tmp_path / "bad.json").write_text(json.dumps(raw))
+    with pytest.raises(CalibrationError, match="largest part"):
+        load_calibration(tmp_path / "bad.json")
+    with pytest.raises(CalibrationError, match="quantile"):
+        calibrate_set(train, cal_errors, parts, quantile="scenario")
+
+
 def _corrupt(tmp_path, edit, name="bad.json"):
     raw = calibration_to_dict(_calibration())
     edit(raw)
