@@ -75,9 +75,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--quantile",
         choices=QUANTILES,
-        default="part",
-        help="a q_hat per scenario from its own scores (default; coverage holds scenario by"
-        " scenario), or one joint q_hat of all the scores",
+        default="joint",
+        help="one joint q_hat of all the scores (default), or a q_hat per scenario from its"
+        " own scores (coverage scenario by scenario)",
     )
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
 

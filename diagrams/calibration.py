@@ -291,7 +291,7 @@ def calibration_from_runs(
     delta: float = DELTA,
     class_split: bool = True,
     pooling: str = "row",
-    quantile: str = "part",
+    quantile: str = "joint",
 ) -> CalibrationSet:
     """The calibration set of trajectories ``0 … n_train - 1`` (sigma) and ``n_train …
     n_train + n_cal - 1`` (scores, q_hat) saved in ``directory``.

@@ -37,13 +37,13 @@ class of the answer it draws.
   ``q_hat = ∞``, is the whole plane.
 
 A :class:`CalibrationSet` calibrates several index sets (one per scenario): each trajectory
-belongs to one part and scores on its part's index set. With ``quantile="part"`` (what
-``pss-drake calibrate`` ships) each part's scores give its own ``q_hat``, so the guarantee
-holds scenario by scenario (split conformal within each scenario); with ``"joint"`` the
-scores of all parts give one quantile, and the guarantee holds over the mixture of scenarios
-the trajectories were drawn from (a hard scenario then spends the δ of the others).
-:meth:`CalibrationSet.part` is one scenario's :class:`Calibration`. A set is saved as a versioned JSON file (:func:`save_calibration`,
-:func:`load_calibration`).
+belongs to one part and scores on its part's index set. With ``quantile="joint"`` (what
+``pss-drake calibrate`` ships) the scores of all parts give one quantile, and the guarantee
+holds over the mixture of scenarios the trajectories were drawn from (a hard scenario then
+spends the δ of the others); with ``"part"`` each part's scores give its own ``q_hat``, so
+the guarantee holds scenario by scenario (split conformal within each scenario).
+:meth:`CalibrationSet.part` is one scenario's :class:`Calibration`. A set is saved as a
+versioned JSON file (:func:`save_calibration`, :func:`load_calibration`).
 """
 
 from __future__ import annotations
