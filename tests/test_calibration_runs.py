@@ -209,6 +209,7 @@ def test_calibrate_command_end_to_end(tmp_path, capsys):
         calibration=None,
         class_split=False,
         sigma="index",
+        quantile="part",
         json=True,
     )
     assert calibrate_cli.main(args) == 0
@@ -217,6 +218,12 @@ def test_calibrate_command_end_to_end(tmp_path, capsys):
     assert cal.parts == ("ceiling", "stack", "dominoes")
     assert cal.n_cal == 3 and all(n == 1 for n in cal.n_train.values())
     assert cal.q_hat == math.inf  # three scores cannot give a 95 % quantile
+    assert cal.quantile == "part" and figures["quantile"] == "part"
+    assert figures["q_hat_per_part"] == {
+        "ceiling": math.inf,
+        "stack": math.inf,
+        "dominoes": math.inf,
+    }
     assert figures["n_cal"] == 3 and set(figures["latency"]) == {"ceiling", "stack", "dominoes"}
     assert figures["latency"]["stack"]["median_ms"] > 0
     errors, classes, meta = load_trajectory(trajectory_path(args.dir, 0))
@@ -243,7 +250,7 @@ def test_calibrate_command_end_to_end(tmp_path, capsys):
     paper = calibration_from_runs(args.dir, n_train=3, n_cal=3, class_split=False, pooling="index")
     assert paper.part("stack").index_set.object_ids[0] == "block0"
     assert paper.settings["sigma_pooling"] == "index"
-    assert "--sigma index --no-class-split" in paper.settings["command"]
+    assert "--sigma index --quantile joint --no-class-split" in paper.settings["command"]
     # A trajectory file of the earlier format (no event classes) is refused, not misread.
     old = trajectory_path(args.dir, 0)
     with np.load(old) as f:
