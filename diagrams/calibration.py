@@ -63,10 +63,14 @@ from .pss import pss_perception
 
 BLOCK = 30
 """Trajectories per seed: ten cases of each of the three scenarios."""
-TRAJECTORY_FORMAT = 4
+TRAJECTORY_FORMAT = 5
 """Layout of a saved trajectory: 2 adds the event class of every answer, 3 the class
-``unseen`` (an answer for an object not measured yet), 4 the classes ``doubtful`` and
-``stale`` (:func:`~pss_drake.conformal.answer_class`)."""
+``unseen`` (an answer for an object not measured yet), 5 the class ``doubtful``
+(:func:`~pss_drake.conformal.answer_class`). Format 4 also had a class ``stale`` (a still
+answer of an object last measured more than 0.5 s before), a part of ``still``: such a file
+is read as format 5, its stale answers as still (:data:`STALE_IN_FORMAT_4`)."""
+STALE_IN_FORMAT_4 = 4
+"""The class index of ``stale`` in a format-4 trajectory."""
 CASES_PER_SCENARIO = 10
 
 
@@ -192,12 +196,18 @@ def save_trajectory(
 
 
 def load_trajectory(path: Path) -> tuple[np.ndarray | None, np.ndarray | None, dict]:
-    """``(errors, classes, meta)`` of a saved trajectory (arrays None for a failed one).
-    Raises ``ValueError`` for a file of another format (older ones lack event classes, or
-    some of them)."""
+    """``(errors, classes, meta)`` of a saved trajectory (arrays None for a failed one); a
+    format-4 file's stale answers are still (:data:`TRAJECTORY_FORMAT`). Raises
+    ``ValueError`` for a file of another format (older ones lack event classes, or some of
+    them)."""
     with np.load(path) as f:
         meta = json.loads(str(f["meta"]))
-        if meta.get("format") != TRAJECTORY_FORMAT:
+        if meta.get("format") == 4:
+            classes = np.asarray(f["classes"])
+            classes = np.where(classes == STALE_IN_FORMAT_4, 0, classes)
+        elif meta.get("format") == TRAJECTORY_FORMAT:
+            classes = np.asarray(f["classes"])
+        else:
             raise ValueError(
                 f"{path} is a calibration trajectory of format {meta.get('format', 1)}, this "
                 f"code reads format {TRAJECTORY_FORMAT} (with its event classes); delete the "
@@ -205,7 +215,7 @@ def load_trajectory(path: Path) -> tuple[np.ndarray | None, np.ndarray | None, d
             )
         if meta.get("error"):
             return None, None, meta
-        return np.asarray(f["errors"], dtype=float), np.asarray(f["classes"]), meta
+        return np.asarray(f["errors"], dtype=float), classes, meta
 
 
 def _run_and_save(directory: str, indices: list[int], seed0: int) -> list[dict]:

@@ -70,7 +70,6 @@ from pss_drake.motion import (
     forecast,
     latest_sample,
     native_future_times,
-    sample_age,
 )
 from pss_drake.occupancy import Occupancy, whole_plane
 from pss_drake.scenarios.base import SceneObject
@@ -95,23 +94,20 @@ CALIBRATION_SCHEMA = "pss-drake-calibration"
 """The ``schema`` field of a calibration file."""
 CALIBRATION_VERSION = 3
 """The version of the calibration file layout this code reads and writes (3: the event
-classes ``doubtful`` and ``stale``, and the ``quantile``: joint or per part)."""
+class ``doubtful``, and the ``quantile``: joint or per part)."""
 _INF = "inf"
 """+∞ in a calibration file (JSON has no infinity)."""
 SHIPPED_CALIBRATION = "calibration.json"
 """The calibration the ``pss`` method uses, package data of :mod:`pss_drake.models`, made by
 ``pss-drake calibrate --out models/calibration.json``."""
-EVENT_CLASSES = ("still", "moving", "unseen", "doubtful", "stale")
-"""What an answer says of an object, and how well what it was made from shows the object
+EVENT_CLASSES = ("still", "moving", "unseen", "doubtful")
+"""What an answer says of an object, and whether what it was made from accounts for it
 (:func:`event_class`, :func:`answer_class`); a class-split index set keeps one sigma row per
 object and class (:func:`class_key`)."""
 STILL_DISTANCE = 0.05
 """A displacement forecast that keeps the object within this of where it is says "still" [m]."""
 CONFIDENT_STATES = ("secure", "grounded")
 """Attachment states of a "still" answer that is sure of it (others make it doubtful)."""
-FRESH_AGE = 0.5
-"""A still answer for an object whose latest sample is older than this at ``t_k`` is stale, s
-(out of view, or only partly in view, for that long)."""
 CLASS_SEPARATOR = "@"
 QUANTILES = ("joint", "part")
 """One q_hat of all the parts' scores, or one per part (:class:`CalibrationSet`)."""
@@ -357,31 +353,27 @@ def event_class(event: ObjectEvent, measured: bool = True) -> str:
 def answer_class(prediction: EventPrediction, tracks: Tracks, object_id: str) -> str:
     """The class of ``prediction``'s answer for ``object_id``, given ``tracks`` (what the
     prediction was made from): :func:`event_class` (unseen when the object's track has no
-    sample at or before ``t_k``), and a still answer is further
-
-    - ``"doubtful"`` when the answer is not sure of it (an attachment state outside
-      :data:`CONFIDENT_STATES`: the world model says ``uncertain`` when something touched the
-      object in a rollout), or when some object of ``tracks`` has no sample yet (the answer
-      cannot account for what that one may do: the stack's ball rolling in unresolved);
-    - ``"stale"`` when its latest sample is more than :data:`FRESH_AGE` older than ``t_k``
-      (the object is out of view: it may have changed unseen);
-    - ``"still"`` otherwise: seen just now, untouched, with every object accounted for.
+    sample at or before ``t_k``), and a still answer is ``"doubtful"`` when the answer is not
+    sure of it (an attachment state outside :data:`CONFIDENT_STATES`: the world model says
+    ``uncertain`` when something touched the object in a rollout) or when some object of
+    ``tracks`` has no sample yet (the answer cannot account for what that one may do: the
+    stack's ball rolling in unresolved); ``"still"`` otherwise.
 
     A standing stack whose ball passes it answers still, a stack the ball strikes (in the
-    rollout) doubtful, so the few hazardous answers that say "still" but fall do not set the
-    disks of every standing object. Raises ``KeyError`` for an object the prediction or the
-    tracks lack."""
+    rollout) doubtful. (A class for still answers of objects out of view was tried: with 30
+    training trajectories per scenario it left the ceiling's fallen-panel row without
+    entries, whose conservative extension then widened that disk from 0.06 to 0.6 m.) Raises
+    ``KeyError`` for an object the prediction or the tracks lack."""
     t_k = float(prediction.t_k)
-    track = tracks.get(object_id)
     event = prediction.event(object_id)
-    label = event_class(event, latest_sample(track, t_k) >= 0)
+    label = event_class(event, latest_sample(tracks.get(object_id), t_k) >= 0)
     if label != "still":
         return label
     if event.attachment_state not in CONFIDENT_STATES or any(
         latest_sample(other, t_k) < 0 for other in tracks.tracks
     ):
         return "doubtful"
-    return "stale" if sample_age(track, t_k) > FRESH_AGE else "still"
+    return "still"
 
 
 def class_key(object_id: str, event_class: str) -> str:

@@ -229,8 +229,8 @@ def test_calibrate_command_end_to_end(tmp_path, capsys):
     errors, classes, meta = load_trajectory(trajectory_path(args.dir, 0))
     assert meta["scenario"] == "ceiling" and errors.shape == scenario_index_set("ceiling").shape
     # The one panel is always measured, and the world model is sure of a still panel (secure
-    # or grounded): still, moving, or stale while it is out of view.
-    allowed = {EVENT_CLASSES.index(c) for c in ("still", "moving", "stale")}
+    # or grounded): still or moving.
+    allowed = {EVENT_CLASSES.index(c) for c in ("still", "moving")}
     assert classes.shape == errors.shape[:2] and set(np.unique(classes)) <= allowed
     assert meta["seed"] == CALIBRATION_SEED and meta["episode"]["sim_time"] >= 20.0
     # An answer every second from 1 s to the horizon (the index set uses 1 ... 19 s).
@@ -251,6 +251,16 @@ def test_calibrate_command_end_to_end(tmp_path, capsys):
     assert paper.part("stack").index_set.object_ids[0] == "block0"
     assert paper.settings["sigma_pooling"] == "index"
     assert "--sigma index --quantile joint --no-class-split" in paper.settings["command"]
+    # Format 4 had a class "stale" (index 4), a part of still: read as still.
+    path = trajectory_path(args.dir, 1)
+    with np.load(path) as f:
+        errors, meta = f["errors"], {**json.loads(str(f["meta"])), "format": 4}
+        classes = np.asarray(f["classes"]).copy()
+    classes[0, :2] = 4
+    np.savez_compressed(path, errors=errors, classes=classes, meta=json.dumps(meta))
+    _, read, _ = load_trajectory(path)
+    np.testing.assert_array_equal(read[0, :2], 0)
+    np.testing.assert_array_equal(read[:, 2:], classes[:, 2:])
     # A trajectory file of the earlier format (no event classes) is refused, not misread.
     old = trajectory_path(args.dir, 0)
     with np.load(old) as f:

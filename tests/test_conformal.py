@@ -14,7 +14,6 @@ from pss_drake.conformal import (
     CALIBRATION_VERSION,
     CEILING_INDEX,
     EVENT_CLASSES,
-    FRESH_AGE,
     PARKED_CENTER,
     ROUTE_INDEX,
     SIGMA_FLOOR,
@@ -598,7 +597,7 @@ def test_event_class_of_each_kind_of_answer():
     assert event_class(still, measured=False) == "unseen"
 
 
-def test_a_still_answer_is_doubtful_or_stale_when_what_it_was_made_from_says_so():
+def test_a_still_answer_is_doubtful_when_what_it_was_made_from_says_so():
     rest = np.zeros((5, 4))
     rest[:, 0] = ROWS[:, 0]
 
@@ -622,20 +621,6 @@ def test_a_still_answer_is_doubtful_or_stale_when_what_it_was_made_from_says_so(
     )
     assert answer_class(answer("secure"), blind, "ball") == "doubtful"
     assert answer_class(answer("secure"), blind, "panel") == "unseen"
-    # Last seen longer ago than FRESH_AGE: stale; just within it: still.
-    for age, label in ((FRESH_AGE + 0.05, "stale"), (FRESH_AGE - 0.05, "still")):
-        ball = TRACKS.get("ball")
-        old = ObjectTrack(
-            "ball",
-            ball.times - age,
-            ball.centroids,
-            ball.extent,
-            ball.velocity,
-            False,
-            T_K - age,
-        )
-        tracks = Tracks(T_K, (TRACKS.get("panel"), old))
-        assert answer_class(answer("secure"), tracks, "ball") == label, age
     # A moving answer stays moving whatever the tracks say.
     assert answer_class(PREDICTION, blind, "ball") == "moving"
 
@@ -666,7 +651,7 @@ def test_split_by_class_files_each_entry_under_its_answer_class():
 def test_a_class_split_calibration_looks_sigma_up_under_the_answer_class():
     keys = class_keys(("panel", "ball"))
     assert keys == tuple(f"{o}@{c}" for o in ("panel", "ball") for c in EVENT_CLASSES)
-    assert EVENT_CLASSES == ("still", "moving", "unseen", "doubtful", "stale")
+    assert EVENT_CLASSES == ("still", "moving", "unseen", "doubtful")
     row = {c: keys.index(f"ball@{c}") for c in EVENT_CLASSES}
     cal = _calibration(object_ids=keys)
     assert cal.index_set.class_split and not _calibration().index_set.class_split
