@@ -578,7 +578,7 @@ def _sleep_at_rest(
         if a is not None and b is not None:
             group[root(a)] = root(b)
     roots = np.array([root(i) for i in range(len(bodies))])
-    asleep = np.array([bool(np.all(at_rest[roots == r])) for r in roots])
+    asleep = ~np.isin(roots, roots[~at_rest])  # no member of its group is moving
     model.tree_sleep_policy[model.body_treeid[bodies[asleep]]] = mujoco.mjtSleepPolicy.mjSLEEP_INIT
     return asleep, roots
 
@@ -642,7 +642,7 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
             total[k] += data.xpos[bodies] - seen
     # A group is disturbed as a whole: a stack struck at its base is struck, even where MuJoCo
     # leaves its top asleep.
-    woken = np.array([woken[groups == g].any() for g in groups])
+    woken = np.isin(groups, groups[woken])
     mean = total / cfg.n_hypotheses
     if not np.all(np.isfinite(mean)):
         raise PredictionFailure("the rollout diverged (non-finite positions)")
