@@ -13,6 +13,7 @@ import numpy as np
 from pss_drake.calibration_runs import CALIBRATION_SEED
 from pss_drake.conformal import (
     DELTA,
+    EVENT_CLASSES,
     N_CAL,
     QUANTILES,
     SIGMA_POOLINGS,
@@ -62,8 +63,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--class-split",
         action=argparse.BooleanOptionalAction,
         default=True,
-        help="sigma per object and event class (still / moving / unseen / doubtful / stale),"
-        " or per object",
+        help=f"sigma per object and event class ({' / '.join(EVENT_CLASSES)}), or per object",
     )
     parser.add_argument(
         "--sigma",

@@ -202,12 +202,7 @@ def load_trajectory(path: Path) -> tuple[np.ndarray | None, np.ndarray | None, d
     them)."""
     with np.load(path) as f:
         meta = json.loads(str(f["meta"]))
-        if meta.get("format") == 4:
-            classes = np.asarray(f["classes"])
-            classes = np.where(classes == STALE_IN_FORMAT_4, 0, classes)
-        elif meta.get("format") == TRAJECTORY_FORMAT:
-            classes = np.asarray(f["classes"])
-        else:
+        if meta.get("format") not in (4, TRAJECTORY_FORMAT):
             raise ValueError(
                 f"{path} is a calibration trajectory of format {meta.get('format', 1)}, this "
                 f"code reads format {TRAJECTORY_FORMAT} (with its event classes); delete the "
@@ -215,6 +210,9 @@ def load_trajectory(path: Path) -> tuple[np.ndarray | None, np.ndarray | None, d
             )
         if meta.get("error"):
             return None, None, meta
+        classes = np.asarray(f["classes"])
+        if meta["format"] == 4:
+            classes = np.where(classes == STALE_IN_FORMAT_4, 0, classes)
         return np.asarray(f["errors"], dtype=float), classes, meta
 
 
@@ -313,8 +311,9 @@ def calibration_from_runs(
     default, split rows pooled, is what the shipped calibration uses: with 30 training
     trajectories per scenario the largest of 30 errors at one entry is a noisy normaliser,
     and a later trajectory that errs where the 30 happened not to sets q_hat (on the
-    shipped calibration's trajectories: q_hat 2.50 per object entry, 4.40 per object-and-
-    class entry, 1.04 per object row, 1.11 per object-and-class row)."""
+    shipped calibration's trajectories: q_hat 2.87 per object entry, 5.29 per object-and-
+    class entry, 1.16 per object row, 1.30 per object-and-class row). ``quantile``: one
+    joint q_hat, or one per scenario (:class:`~pss_drake.conformal.CalibrationSet`)."""
     train, train_meta = _gather(directory, range(n_train), class_split)
     cal, cal_meta = _gather(directory, range(n_train, n_train + n_cal), class_split)
     index_sets = {s: scenario_index_set(s, class_split=class_split) for s in SCENARIOS}
