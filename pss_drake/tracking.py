@@ -92,6 +92,9 @@ class ShapePrior:
     offset_range: tuple[float, float] = (0.0, 0.0)
     diameter: float = 0.0
     """The largest distance between two of the body's points, m (0: unknown)."""
+    sphere_radius: float = 0.0
+    """A sphere's radius, m (0: not a sphere): its centre is fitted to the visible points
+    (:func:`fit_sphere_centre`)."""
 
     @staticmethod
     def from_object(obj: SceneObject) -> ShapePrior:
@@ -108,7 +111,9 @@ class ShapePrior:
             )
         if obj.shape == "sphere" and len(obj.size) >= 1:
             r = float(obj.size[0])
-            return ShapePrior(4.0 / 3.0 * np.pi * r**3, (2.0 * r / 3.0, 2.0 * r / 3.0), 2.0 * r)
+            return ShapePrior(
+                4.0 / 3.0 * np.pi * r**3, (2.0 * r / 3.0, 2.0 * r / 3.0), 2.0 * r, r
+            )
         return ShapePrior()
 
     def offset(self, projected_area: float) -> float:
@@ -194,10 +199,48 @@ def measure(
             # offset the shape allows, not V / (2P) of a sliver.
             offset = priors[i].offset_range[0] if truncated[i] else priors[i].offset(areas[i])
             surface = surface + offset * ray / np.linalg.norm(ray)
+            if priors[i].sphere_radius > 0.0:
+                surface = fit_sphere_centre(group, priors[i].sphere_radius, surface)
         centroids[i] = surface
     near = np.linalg.norm(centroids - p_WC, axis=1) < config.close_range  # NaN: False
     partial = truncated | near
     return Detections(frame.time, seen, centroids, extents, areas, pixels, partial, reach)
+
+
+def fit_sphere_centre(
+    points: np.ndarray, radius: float, start: np.ndarray, iterations: int = 8
+) -> np.ndarray:
+    """The centre (3,) of the sphere of known ``radius`` that best fits ``points`` (n, 3) on
+    its visible surface (least squares of ``|p - c| - radius``, Gauss-Newton from ``start``).
+
+    A ball partly hidden behind a box shows only the side the box leaves free: the visible
+    surface's centroid, moved back along the view by 2r/3, then lies off the centre toward
+    that side (9 cm for the stack's ball passing behind the stack). The fitted sphere does
+    not. ``start`` is returned where the points cannot fix the centre (fewer than 4, a
+    singular fit, or a centre more than ``radius`` from ``start``: a fit of a few pixels on
+    one facet).
+    """
+    pts = np.asarray(points, dtype=float)
+    start = np.asarray(start, dtype=float)
+    if pts.shape[0] < 4 or not np.all(np.isfinite(start)):
+        return start.copy()
+    centre = start.copy()
+    for _ in range(iterations):
+        offsets = pts - centre
+        dist = np.linalg.norm(offsets, axis=1)
+        if np.any(dist < 1e-9):
+            return start.copy()
+        jac = -offsets / dist[:, None]  # d(|p - c|)/dc
+        normal = jac.T @ jac
+        if np.linalg.cond(normal) > 1e8:
+            return start.copy()
+        step = np.linalg.solve(normal, -jac.T @ (dist - radius))
+        centre = centre + step
+        if float(np.linalg.norm(step)) < 1e-6:
+            break
+    if not np.all(np.isfinite(centre)) or np.linalg.norm(centre - start) > radius:
+        return start.copy()
+    return centre
 
 
 def fit_velocity(times: np.ndarray, positions: np.ndarray) -> np.ndarray:

@@ -331,7 +331,7 @@ def test_fallen_slab_lies_still(predictor):
     pred = predictor.predict(request(2.0, "dominoes", [track], [slab]))
     assert pred.valid, pred.reason
     assert np.abs(pred.event("slab").displacements[:, 1:]).max() < 0.03
-    centres, quats = _poses([slab], centre[-1:], np.zeros((1, 3)), RolloutConfig())
+    centres, quats, _ = _poses([slab], centre[-1:], np.zeros((1, 3)), RolloutConfig())
     assert centres[0, 2] == pytest.approx(0.05)  # lying on its broad face, not stood up
     assert not np.allclose(quats[0], [1.0, 0.0, 0.0, 0.0])
 

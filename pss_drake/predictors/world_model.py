@@ -262,6 +262,19 @@ class RolloutConfig:
     it starts asleep (MuJoCo sleeping) and stays where it is until something awake touches
     it, m/s. The rebuilt world only approximates the real one (upright at yaw 0 at partial-view
     centroids), so a standing stack left awake in it may sway or topple by itself."""
+    placed_tolerance: float = 0.1
+    """An object at rest whose tracked centre at ``t_k`` is within this of where the inventory
+    placed it (:attr:`~pss_drake.scenarios.base.SceneObject.placed`, with ``placed_quat``) has
+    not moved: it is rebuilt at its placed pose, m. Its tracked centroid is biased by what the
+    camera sees of it (up to ~8 cm up, for the top box of a stack seen from below its top), and
+    its yaw cannot be measured from a world-axis extent; rebuilt upright at yaw 0, a stack turned
+    toward a ball took the strike on its narrow end and did not tip."""
+    stack_gap: float = 0.1
+    """Objects at rest one above the other (footprints overlapping) with a vertical gap up to
+    this belong to one touching group even where they do not touch in the rebuild, m. A partial
+    view biases an upper box's centroid upward, so it may start a few cm above the box that
+    holds it (more than ``snap_tolerance``); left in a group of its own, it stayed asleep in
+    mid-air when the box below was struck away, and was answered ``secure``."""
     seed: int = 0x5EED
     """Mixed with ``t_k`` to seed the hypotheses."""
     motion: MotionConfig = field(default_factory=MotionConfig)
@@ -487,15 +500,32 @@ LYING_AXES = ((0, 1, 2), (0, 2, 1), (2, 1, 0))
 """World (x, y, z) half extents of each orientation, as indices into the local ones."""
 
 
+def _unmoved(
+    inventory: Sequence[SceneObject], centres: np.ndarray, velocities: np.ndarray, cfg: RolloutConfig
+) -> np.ndarray:
+    """Which objects are where the inventory placed them, at rest (n,) bool: slower than
+    :attr:`RolloutConfig.rest_speed`, centre within :attr:`RolloutConfig.placed_tolerance` of
+    the placed one, and the placed orientation known."""
+    out = np.zeros(len(inventory), dtype=bool)
+    for i, obj in enumerate(inventory):
+        if obj.placed is None or obj.placed_quat is None:
+            continue
+        near = np.linalg.norm(centres[i] - np.asarray(obj.placed, dtype=float))
+        out[i] = near <= cfg.placed_tolerance and np.linalg.norm(velocities[i]) < cfg.rest_speed
+    return out
+
+
 def _poses(
     inventory: Sequence[SceneObject],
     centres: np.ndarray,
     velocities: np.ndarray,
     cfg: RolloutConfig,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Start centres (n, 3) and orientations (n, 4) of the rebuilt objects.
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Start centres (n, 3), orientations (n, 4) and world-axis half extents (n, 3) of the
+    rebuilt objects.
 
-    Upright at yaw 0, except a box whose centre is too low to stand upright: it lies in the
+    An object that has not moved (:func:`_unmoved`) starts at its placed pose. Any other is
+    upright at yaw 0, except a box whose centre is too low to stand upright: it lies in the
     resting orientation whose half height is closest to its centre's height. Then, lowest
     first, slow objects near a support (the floor, or the top of an object below whose
     footprint overlaps theirs) are set onto it.
@@ -504,8 +534,15 @@ def _poses(
     out = np.array(centres, dtype=float)
     quats = np.tile(LYING_QUATS[0], (len(inventory), 1))
     half = local.copy()
+    unmoved = _unmoved(inventory, out, velocities, cfg)
     for i, obj in enumerate(inventory):
-        if obj.shape == "box" and out[i, 2] < local[i, 2] - cfg.snap_tolerance:
+        if unmoved[i]:
+            out[i] = obj.placed
+            quats[i] = obj.placed_quat
+            rotation = np.zeros(9)
+            mujoco.mju_quat2Mat(rotation, quats[i])
+            half[i] = np.abs(rotation.reshape(3, 3)) @ local[i]  # its bounding box's
+        elif obj.shape == "box" and out[i, 2] < local[i, 2] - cfg.snap_tolerance:
             k = int(np.argmin([abs(local[i, axes[2]] - out[i, 2]) for axes in LYING_AXES]))
             quats[i] = LYING_QUATS[k]
             half[i] = local[i, list(LYING_AXES[k])]
@@ -523,7 +560,7 @@ def _poses(
                 out[i, 2] = support + half[i, 2]
         out[i, 2] = max(out[i, 2], half[i, 2])  # never start inside the floor
         placed.append(int(i))
-    return out, quats
+    return out, quats, half
 
 
 def _build_model(
@@ -555,16 +592,17 @@ def _build_model(
     return spec.compile()
 
 
-def _sleep_at_rest(
-    model: mujoco.MjModel, data: mujoco.MjData, bodies: np.ndarray, at_rest: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Start asleep every group of touching objects (at the start pose) that are all
-    ``at_rest``. Returns which objects sleep, and each object's group (a label per object).
-    A sleeping object keeps its pose until an awake body touches it. A group that touches a
-    moving object stays awake: MuJoCo would refuse to put it to sleep."""
-    mujoco.mj_resetData(model, data)
-    mujoco.mj_forward(model, data)
-    index = {int(b): i for i, b in enumerate(bodies)}
+def _touching_groups(
+    model: mujoco.MjModel,
+    data: mujoco.MjData,
+    bodies: np.ndarray,
+    centres: np.ndarray,
+    half: np.ndarray,
+    cfg: RolloutConfig,
+) -> np.ndarray:
+    """A group label per object (the lowest index of its group): objects in contact at the
+    start pose (after ``mj_forward``), or one above the other with overlapping footprints and
+    a vertical gap of at most :attr:`RolloutConfig.stack_gap`, are in one group."""
     group = list(range(len(bodies)))
 
     def root(i: int) -> int:
@@ -572,15 +610,58 @@ def _sleep_at_rest(
             i = group[i]
         return i
 
+    def join(a: int, b: int) -> None:
+        ra, rb = root(a), root(b)
+        group[max(ra, rb)] = min(ra, rb)
+
+    index = {int(b): i for i, b in enumerate(bodies)}
     for contact in data.contact[: data.ncon]:
         a = index.get(int(model.geom_bodyid[contact.geom1]))
         b = index.get(int(model.geom_bodyid[contact.geom2]))
         if a is not None and b is not None:
-            group[root(a)] = root(b)
-    roots = np.array([root(i) for i in range(len(bodies))])
-    asleep = ~np.isin(roots, roots[~at_rest])  # no member of its group is moving
+            join(a, b)
+    for a in range(len(bodies)):
+        for b in range(a + 1, len(bodies)):
+            overlaps = np.all(np.abs(centres[a, :2] - centres[b, :2]) < half[a, :2] + half[b, :2])
+            gap = abs(centres[a, 2] - centres[b, 2]) - half[a, 2] - half[b, 2]
+            if overlaps and gap <= cfg.stack_gap:
+                join(a, b)
+    return np.array([root(i) for i in range(len(bodies))])
+
+
+def _sleep_at_rest(
+    model: mujoco.MjModel,
+    data: mujoco.MjData,
+    bodies: np.ndarray,
+    at_rest: np.ndarray,
+    centres: np.ndarray,
+    half: np.ndarray,
+    cfg: RolloutConfig,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Start asleep every touching group (:func:`_touching_groups`, at the start pose) whose
+    objects are all ``at_rest``. Returns which objects sleep, and each object's group label.
+    A sleeping object keeps its pose until an awake body touches its group
+    (:func:`_link_sleeping_groups`). A group that holds a moving object stays awake: MuJoCo
+    would refuse to put it to sleep."""
+    mujoco.mj_resetData(model, data)
+    mujoco.mj_forward(model, data)
+    groups = _touching_groups(model, data, bodies, centres, half, cfg)
+    asleep = ~np.isin(groups, groups[~at_rest])  # no member of its group is moving
     model.tree_sleep_policy[model.body_treeid[bodies[asleep]]] = mujoco.mjtSleepPolicy.mjSLEEP_INIT
-    return asleep, roots
+    return asleep, groups
+
+
+def _link_sleeping_groups(
+    data: mujoco.MjData, trees: np.ndarray, groups: np.ndarray, asleep: np.ndarray
+) -> None:
+    """Make each sleeping group one MuJoCo sleep cycle (``tree_asleep`` holds, per sleeping
+    tree, the next tree of its cycle), so that a touch anywhere wakes the whole group, as it
+    would wake a sleeping island. ``mj_resetData`` builds the cycles from contacts alone, and
+    a box that starts a few cm above the box holding it is not in contact with it. Call after
+    every ``mj_resetData``."""
+    for label in np.unique(groups[asleep]):
+        members = trees[asleep & (groups == label)]
+        data.tree_asleep[members] = np.roll(members, -1)
 
 
 def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dict]:
@@ -596,12 +677,16 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
             for obj in inventory
         ]
     )
-    centres, quats = _poses(inventory, seen.copy(), velocities, cfg)
+    centres, quats, half = _poses(inventory, seen.copy(), velocities, cfg)
+    # Answers are displacements from where the forecast starts each object (the tracked
+    # centre), but from the placed centre for one rebuilt there (its centroid's bias is no
+    # motion).
+    origin = np.where(_unmoved(inventory, seen, velocities, cfg)[:, None], centres, seen)
     model = _build_model(inventory, centres, quats, cfg)
     data = mujoco.MjData(model)
     bodies = np.array([model.body(obj.object_id).id for obj in inventory])
     at_rest = np.linalg.norm(velocities, axis=1) < cfg.rest_speed
-    at_rest, groups = _sleep_at_rest(model, data, bodies, at_rest)
+    at_rest, groups = _sleep_at_rest(model, data, bodies, at_rest, centres, half, cfg)
     mass0 = model.body_mass.copy()
     inertia0 = model.body_inertia.copy()
     n = len(inventory)
@@ -630,6 +715,7 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
         v *= speed[:, None]
         v[at_rest] = 0.0
         mujoco.mj_resetData(model, data)  # every object at its start pose (the model's)
+        _link_sleeping_groups(data, trees, groups, at_rest)
         qvel = data.qvel.reshape(n, 6)
         qvel[:, :3] = v
         qvel[on_floor, 3] = -v[on_floor, 1] / radius[on_floor]
@@ -639,9 +725,8 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
             for chunk in np.diff(np.append(np.arange(0, nstep, mujoco.mjMINAWAKE), nstep)):
                 mujoco.mj_step(model, data, nstep=int(chunk))
                 woken |= data.tree_awake[trees].astype(bool)
-            total[k] += data.xpos[bodies] - seen
-    # A group is disturbed as a whole: a stack struck at its base is struck, even where MuJoCo
-    # leaves its top asleep.
+            total[k] += data.xpos[bodies] - origin
+    # A group is disturbed as a whole (it also wakes as one: _link_sleeping_groups).
     woken = np.isin(groups, groups[woken])
     mean = total / cfg.n_hypotheses
     if not np.all(np.isfinite(mean)):

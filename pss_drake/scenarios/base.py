@@ -96,6 +96,10 @@ class SceneObject:
     mass: float | None = None
     """Nominal mass, kg, or None: what the inventory knows of the object (an empty cardboard
     box, a stone ball), a static property like its shape and size, not hidden state."""
+    placed_quat: tuple[float, float, float, float] | None = None
+    """How the object was turned when the scene began, (w, x, y, z), with :attr:`placed`: the
+    layout the scene was set up with, not hidden state. A predictor may rebuild an object it
+    sees where it was placed, at rest, in this orientation."""
 
 
 @dataclass
@@ -135,15 +139,16 @@ class ScenarioScene:
 def placed_inventory(
     model: mujoco.MjModel, objects: Sequence[SceneObject]
 ) -> tuple[SceneObject, ...]:
-    """The inventory as the scene begins: every object's ``placed`` centre (its body's
-    position in the model's initial configuration, ``qpos0``) and its nominal ``mass`` (the
-    body's)."""
+    """The inventory as the scene begins: every object's ``placed`` centre and
+    ``placed_quat`` (its body's pose in the model's initial configuration, ``qpos0``) and its
+    nominal ``mass`` (the body's)."""
     data = mujoco.MjData(model)
     mujoco.mj_kinematics(model, data)
     return tuple(
         replace(
             o,
             placed=tuple(float(v) for v in data.xpos[model.body(o.body).id]),
+            placed_quat=tuple(float(v) for v in data.xquat[model.body(o.body).id]),
             mass=float(model.body_mass[model.body(o.body).id]),
         )
         for o in objects
