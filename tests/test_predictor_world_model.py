@@ -441,3 +441,69 @@ def test_the_inventory_masses_set_the_rollout(predictor):
     bad = (dataclasses.replace(block, mass=-1.0), ball)
     answer = predictor.predict(dataclasses.replace(req, inventory=bad))
     assert not answer.valid and "mass" in answer.reason
+
+
+def _struck_stack_with_a_gap(t_k=1.0, gap=0.07):
+    """A light 0.3 m box on a narrow base box, its centroid seen ``gap`` above where it rests
+    (a partial view from below its top), and a heavy ball rolling into the base box along -x
+    fast enough to knock it out from under the top box."""
+    base = SceneObject("base", "base", 0.3, shape="box", size=(0.3, 0.16, 0.3), mass=0.3)
+    top = SceneObject("top", "top", 0.3, shape="box", size=(0.3, 0.3, 0.3), mass=0.3)
+    ball = SceneObject("ball", "ball", 0.15, shape="sphere", size=(0.15,), mass=3.0)
+    times = np.arange(t_k - 0.5, t_k + 1e-9, 0.05)
+    n = times.size
+    v = np.array([-2.0, 0.0, 0.0])
+    tracks = [
+        make_track("base", times, np.tile([0.0, 0.0, 0.15], (n, 1)), [0.3] * 3, [0] * 3),
+        make_track("top", times, np.tile([0.0, 0.0, 0.45 + gap], (n, 1)), [0.3] * 3, [0] * 3),
+        make_track(
+            "ball", times, np.array([0.6, 0.0, 0.15]) + (times - t_k)[:, None] * v, [0.3] * 3, v
+        ),
+    ]
+    return request(t_k, "stack", tracks, (base, top, ball))
+
+
+def test_a_box_seen_above_its_support_wakes_and_falls_with_it(predictor):
+    # Its gap (0.07 m) is beyond snap_tolerance, so it starts in mid-air, not touching the
+    # base box. It is one group with the base all the same (stack_gap), so the strike on the
+    # base wakes it: it falls, and is not answered secure.
+    answer = predictor.predict(_struck_stack_with_a_gap())
+    assert answer.valid, answer.reason
+    top = answer.event("top")
+    assert top.attachment_state == "uncertain"
+    assert top.displacements[-1, 3] < -0.1  # it fell ...
+    assert np.linalg.norm(top.displacements[-1, 1:3]) > 0.3  # ... and was carried along
+    assert answer.event("base").attachment_state == "uncertain"
+    # Left a group of its own, it hung asleep in mid-air while the base was struck away
+    # (touched, at most, by the base tipping on its way out).
+    apart = WorldModelPredictor(config=WorldModelConfig(rollout=RolloutConfig(stack_gap=0.0)))
+    alone = apart.predict(_struck_stack_with_a_gap()).event("top")
+    assert np.linalg.norm(alone.displacements[-1, 1:3]) < 0.1
+
+
+def test_an_object_where_it_was_placed_is_rebuilt_in_its_placed_pose():
+    yaw = -0.6
+    quat = (float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2)))
+    box = SceneObject(
+        "box",
+        "box",
+        0.3,
+        shape="box",
+        size=(0.42, 0.16, 0.24),
+        placed=(1.0, 0.5, 0.12),
+        placed_quat=quat,
+    )
+    cfg = RolloutConfig()
+    still = np.zeros((1, 3))
+    # Seen at rest 5 cm above where it was placed (a partial view): at its placed pose.
+    centres, quats, half = _poses([box], np.array([[1.01, 0.49, 0.17]]), still, cfg)
+    np.testing.assert_allclose(centres[0], box.placed)
+    np.testing.assert_allclose(quats[0], quat)
+    # Its world-axis half extents are the turned box's bounding box.
+    c, s = abs(np.cos(yaw)), abs(np.sin(yaw))
+    np.testing.assert_allclose(half[0], [0.21 * c + 0.08 * s, 0.21 * s + 0.08 * c, 0.12])
+    # Moved away, or moving, it is rebuilt upright at yaw 0 where it is tracked.
+    for centre, velocity in (([1.4, 0.5, 0.12], still), ([1.01, 0.5, 0.12], [[0.3, 0, 0]])):
+        centres, quats, _ = _poses([box], np.array([centre]), np.array(velocity), cfg)
+        np.testing.assert_allclose(centres[0, :2], centre[:2])
+        np.testing.assert_allclose(quats[0], [1.0, 0.0, 0.0, 0.0])

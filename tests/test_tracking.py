@@ -27,6 +27,7 @@ from pss_drake.tracking import (  # noqa: E402
     Detections,
     ShapePrior,
     TrackerConfig,
+    fit_sphere_centre,
     fit_velocity,
     initial_tracks,
     measure,
@@ -163,6 +164,45 @@ def test_centre_correction_moves_the_visible_face_to_the_centre(world):
     # The shadow of a face-on box is its face.
     assert corrected.areas[BOX] == pytest.approx(4 * BOX_HALF[1] * BOX_HALF[2], rel=0.1)
     renderer.close()
+
+
+def test_a_ball_partly_hidden_is_fitted_to_its_centre(world):
+    # The box hides the ball's near side in -y: the visible surface's centroid, moved back
+    # along the view, lies off the centre toward +y; the sphere fitted to the points does not.
+    model, data, renderer = world
+    box, ball = np.array([1.6, 0.0, 0.45]), np.array([2.2, 0.25, 0.45])
+    frame = renderer.render(scene_state(model, data, box, ball), time=0.0, rgb=False)
+    fitted = measure(frame, shape_priors(OBJECTS))
+    no_fit = (shape_priors(OBJECTS)[BOX], ShapePrior.from_object(OBJECTS[BALL]))
+    no_fit = (no_fit[0], ShapePrior(no_fit[1].volume, no_fit[1].offset_range, no_fit[1].diameter))
+    surface = measure(frame, no_fit)
+    assert fitted.seen[BALL]
+    assert np.linalg.norm(fitted.centroids[BALL] - ball) < 0.015, fitted.centroids[BALL] - ball
+    assert np.linalg.norm(surface.centroids[BALL] - ball) > 0.03, surface.centroids[BALL] - ball
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    centre=st.tuples(*[st.floats(-2.0, 2.0)] * 3),
+    radius=st.floats(0.05, 0.5),
+    azimuth=st.floats(0.0, 2 * np.pi),
+)
+def test_fit_sphere_centre_on_a_cap_and_where_it_cannot(centre, radius, azimuth):
+    rng = np.random.default_rng(0)
+    c = np.array(centre)
+    # A quarter of the sphere's surface about one direction: what a camera sees of a ball
+    # half hidden.
+    direction = np.array([np.cos(azimuth), np.sin(azimuth), 0.3])
+    direction /= np.linalg.norm(direction)
+    u = rng.normal(size=(400, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    cap = u[u @ direction > 0.5]
+    start = c + 0.6 * radius * rng.normal(size=3) / np.sqrt(3)
+    np.testing.assert_allclose(fit_sphere_centre(c + radius * cap, radius, start), c, atol=1e-6)
+    # Too few points, or a start too far for the fit to stay within the radius: the start.
+    np.testing.assert_array_equal(fit_sphere_centre(c + radius * cap[:3], radius, start), start)
+    same = np.tile(c + radius * direction, (10, 1))  # one point: the normal matrix is singular
+    np.testing.assert_array_equal(fit_sphere_centre(same, radius, start), start)
 
 
 def test_missed_detection_keeps_the_last_track(world):
