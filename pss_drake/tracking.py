@@ -19,7 +19,10 @@ exactly ``V / (2 P)`` in front of the centre, V its volume (the front and back s
 mirror images, and the chords between them integrate to V over the shadow P). A sphere gives
 2r/3, a box seen face-on half its depth. The tracker uses the inventory's shape and size for
 V and clips the offset to what the shape allows in any orientation (:class:`ShapePrior`), so
-a partly occluded or cut-off object (P too small) is not pushed too far.
+a partly occluded or cut-off object (P too small) is not pushed too far. A sphere's centre
+is then fitted to its visible points (:func:`fit_sphere_centre`, the inventory's radius):
+for a ball partly hidden behind a box, the visible surface's centroid lies off its centre
+toward the side that is seen.
 
 :func:`update_tracks` appends detections to each object's recent history (Drake keeps it in
 the Context: the :class:`~pss_drake.events.Tracks` value *is* the tracker's state) and fits

@@ -35,16 +35,19 @@ scene) would need its own prior.
 
 *Stack / dominoes*: a MuJoCo model is rebuilt from the inventory (boxes and spheres with
 their sizes and the inventory's nominal masses, or the volume times a nominal density per
-shape where it gives none) placed at the tracked centroids, upright with yaw 0 (the
-measured extent is a partial, world-axis spread, which cannot give the sign of a yaw, so
-none is estimated; a box too low to stand lies in the resting orientation that fits its
-centre's height), and objects that rest within ``snap_tolerance`` of the floor or of an
-object below are set onto it (tracking noise would otherwise start them interpenetrating or
-dropping). Objects at rest (tracked slower than ``rest_speed``, or not seen yet) start
-asleep, group by touching group, and keep their pose until something awake touches them:
-the rebuilt stack only approximates the real one, and left awake it swayed by itself, which
-made every standing stack "moving"; an object no rollout woke is answered ``secure``, any
-other ``uncertain`` (a group is woken as a whole). It is rolled out for 2.5 s from the
+shape where it gives none). An object at rest within ``placed_tolerance`` of where the
+inventory placed it has not moved and starts in its placed pose (centre and orientation:
+the scene's layout, like its shapes). Any other starts at its tracked centroid, upright
+with yaw 0 (the measured extent is a partial, world-axis spread, which cannot give the sign
+of a yaw, so none is estimated; a box too low to stand lies in the resting orientation that
+fits its centre's height). Objects that rest within ``snap_tolerance`` of the floor or of
+an object below are set onto it (tracking noise would otherwise start them interpenetrating
+or dropping). Objects at rest (tracked slower than ``rest_speed``, or not seen yet) start
+asleep, by touching group (in contact, or one above the other within ``stack_gap``), and a
+group keeps its pose until something awake touches it, then wakes as a whole (one MuJoCo
+sleep cycle): the rebuilt stack only approximates the real one, and left awake it swayed by
+itself, which made every standing stack "moving"; an object no rollout woke is answered
+``secure``, any other ``uncertain``. It is rolled out for 2.5 s from the
 tracked velocities (a sphere on the floor rolls without slipping) under ``n_hypotheses``
 sampled hypotheses (per-object mass factors, one friction coefficient, per-object speed and
 heading perturbations; the generator is seeded from ``t_k``, so the same request gets the
