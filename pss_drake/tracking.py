@@ -114,9 +114,7 @@ class ShapePrior:
             )
         if obj.shape == "sphere" and len(obj.size) >= 1:
             r = float(obj.size[0])
-            return ShapePrior(
-                4.0 / 3.0 * np.pi * r**3, (2.0 * r / 3.0, 2.0 * r / 3.0), 2.0 * r, r
-            )
+            return ShapePrior(4.0 / 3.0 * np.pi * r**3, (2.0 * r / 3.0, 2.0 * r / 3.0), 2.0 * r, r)
         return ShapePrior()
 
     def offset(self, projected_area: float) -> float:

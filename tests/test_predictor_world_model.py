@@ -15,6 +15,7 @@ from pss_drake.predictors.world_model import (
     RolloutConfig,
     WorldModelConfig,
     WorldModelPredictor,
+    _lagged_start,
     _poses,
     load_prior,
 )
@@ -507,3 +508,34 @@ def test_an_object_where_it_was_placed_is_rebuilt_in_its_placed_pose():
         centres, quats, _ = _poses([box], np.array([centre]), np.array(velocity), cfg)
         np.testing.assert_allclose(centres[0, :2], centre[:2])
         np.testing.assert_allclose(quats[0], [1.0, 0.0, 0.0, 0.0])
+
+
+def test_a_ball_out_of_view_rolls_through_its_lag_in_the_world():
+    # Last seen 0.5 s ago, 0.5 m short of a block, rolling into it at 2 m/s: the forecast
+    # carries it on 1 m, to the block's far side. The rollout starts it where it was seen
+    # and rolls it through those 0.5 s, so it strikes the block, as it did.
+    block = SceneObject("block", "block", 0.26, shape="box", size=(0.3, 0.3, 0.3), mass=0.5)
+    ball = SceneObject("ball", "ball", radius=0.15, shape="sphere", size=(0.15,), mass=3.0)
+    t_k, seen_at = 1.5, np.arange(0.5, 1.0 + 1e-9, 0.05)
+    v = np.array([-2.0, 0.0, 0.0])
+    tracks = [
+        make_track("block", [t_k], [[0.0, 0.0, 0.15]], [0.3] * 3, [0] * 3),
+        make_track(
+            "ball", seen_at, np.array([0.5, 0.0, 0.15]) + (seen_at - 1.0)[:, None] * v, [0.3] * 3, v
+        ),
+    ]
+    req = request(t_k, "dominoes", tracks, (block, ball))
+    start, lag = _lagged_start(
+        req,
+        np.array([[0.0, 0.0, 0.15], [-0.5, 0.0, 0.15]]),
+        np.array([[0.0] * 3, v]),
+        RolloutConfig(),
+    )
+    assert lag == pytest.approx(0.5)
+    np.testing.assert_allclose(start[1], [0.5, 0.0, 0.15])  # where it was last seen
+    np.testing.assert_allclose(start[0], [0.0, 0.0, 0.15])  # at rest: where it is
+    answer = WorldModelPredictor().predict(req)
+    assert answer.valid, answer.reason
+    struck = answer.event("block")
+    assert struck.attachment_state == "uncertain"
+    assert struck.displacements[-1, 1] < -0.2

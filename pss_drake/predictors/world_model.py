@@ -84,7 +84,7 @@ from pss_drake.events import (
     ObjectTrack,
     parse_prediction,
 )
-from pss_drake.motion import MotionConfig, reference_centre
+from pss_drake.motion import MotionConfig, reference_centre, sample_age
 from pss_drake.predictors.base import PredictionRequest
 from pss_drake.scenarios.base import SceneObject
 
@@ -504,7 +504,10 @@ LYING_AXES = ((0, 1, 2), (0, 2, 1), (2, 1, 0))
 
 
 def _unmoved(
-    inventory: Sequence[SceneObject], centres: np.ndarray, velocities: np.ndarray, cfg: RolloutConfig
+    inventory: Sequence[SceneObject],
+    centres: np.ndarray,
+    velocities: np.ndarray,
+    cfg: RolloutConfig,
 ) -> np.ndarray:
     """Which objects are where the inventory placed them, at rest (n,) bool: slower than
     :attr:`RolloutConfig.rest_speed`, centre within :attr:`RolloutConfig.placed_tolerance` of
@@ -667,6 +670,34 @@ def _link_sleeping_groups(
         data.tree_asleep[members] = np.roll(members, -1)
 
 
+def _lagged_start(
+    request: PredictionRequest, seen: np.ndarray, velocities: np.ndarray, cfg: RolloutConfig
+) -> tuple[np.ndarray, float]:
+    """Where the rollout starts each object (n, 3), and how long before ``t_k`` that is, s.
+
+    ``seen`` is where the forecast takes each object to be at ``t_k``: its latest sample,
+    carried on at its planar velocity for up to ``motion.carry_on`` s
+    (:func:`~pss_drake.motion.reference_centre`). Carried on in a straight line, a ball last
+    seen 0.75 s before, rolling into a domino, was put on the far side of it, and the domino
+    it had struck was answered "still". So the rollout starts ``lag`` s before ``t_k`` (the
+    longest carry of a moving object, at most ``carry_on``), with each moving object that much
+    farther back along its velocity (the one carried longest at its latest sample), and runs
+    through the lag before the answer's times: the carry-on goes through the world's physics.
+    Objects at rest start where they are."""
+    moving = np.linalg.norm(velocities, axis=1) >= cfg.rest_speed
+    carried = np.array(
+        [
+            min(sample_age(request.tracks.get(obj.object_id), request.t_k), cfg.motion.carry_on)
+            for obj in request.inventory
+        ]
+    )
+    lag = float(np.max(carried[moving], initial=0.0))
+    lag = round(lag / cfg.timestep) * cfg.timestep
+    start = np.array(seen, dtype=float)
+    start[moving, :2] -= velocities[moving, :2] * lag
+    return start, lag
+
+
 def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dict]:
     inventory = request.inventory
     if not inventory:
@@ -680,11 +711,12 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
             for obj in inventory
         ]
     )
-    centres, quats, half = _poses(inventory, seen.copy(), velocities, cfg)
+    start, lag = _lagged_start(request, seen, velocities, cfg)
+    centres, quats, half = _poses(inventory, start, velocities, cfg)
     # Answers are displacements from where the forecast starts each object (the tracked
     # centre), but from the placed centre for one rebuilt there (its centroid's bias is no
     # motion).
-    origin = np.where(_unmoved(inventory, seen, velocities, cfg)[:, None], centres, seen)
+    origin = np.where(_unmoved(inventory, start, velocities, cfg)[:, None], centres, seen)
     model = _build_model(inventory, centres, quats, cfg)
     data = mujoco.MjData(model)
     bodies = np.array([model.body(obj.object_id).id for obj in inventory])
@@ -695,7 +727,7 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
     n = len(inventory)
     t_seed = int(round(abs(request.t_k) * 1000.0))
     rng = np.random.default_rng([cfg.seed, t_seed, int(request.t_k < 0)])
-    knots = np.round(np.asarray(DISPLACEMENT_DT) / cfg.timestep).astype(int)
+    knots = np.round((lag + np.asarray(DISPLACEMENT_DT)) / cfg.timestep).astype(int)
     steps = np.diff(np.concatenate([[0], knots]))
     radius = np.array([o.size[0] if o.shape == "sphere" else 0.0 for o in inventory])
     on_floor = (radius > 0) & (np.abs(centres[:, 2] - radius) <= cfg.snap_tolerance)
