@@ -355,9 +355,11 @@ def answer_class(prediction: EventPrediction, tracks: Tracks, object_id: str) ->
     prediction was made from): :func:`event_class` (unseen when the object's track has no
     sample at or before ``t_k``), and a still answer is ``"doubtful"`` when the answer is not
     sure of it (an attachment state outside :data:`CONFIDENT_STATES`: the world model says
-    ``uncertain`` when something touched the object in a rollout) or when some object of
-    ``tracks`` has no sample yet (the answer cannot account for what that one may do: the
-    stack's ball rolling in unresolved); ``"still"`` otherwise.
+    ``uncertain`` when something touched the object in a rollout) or when another object of
+    ``tracks`` has fewer than two samples (no sample yet, or one: no measured velocity), so
+    the answer cannot account for what that one may do (the stack's ball rolling in
+    unresolved; the chain's ball seen in one frame, then out of view while it strikes the
+    first slab); ``"still"`` otherwise.
 
     A standing stack whose ball passes it answers still, a stack the ball strikes (in the
     rollout) doubtful. (A class for still answers of objects out of view was tried: with 30
@@ -370,7 +372,9 @@ def answer_class(prediction: EventPrediction, tracks: Tracks, object_id: str) ->
     if label != "still":
         return label
     if event.attachment_state not in CONFIDENT_STATES or any(
-        latest_sample(other, t_k) < 0 for other in tracks.tracks
+        latest_sample(other, t_k) < 1  # fewer than two samples
+        for other in tracks.tracks
+        if other.object_id != object_id
     ):
         return "doubtful"
     return "still"

@@ -1,6 +1,7 @@
 """Conformal calibration: sigma, scores, q_hat, coverage, calibration files, the predicted
 occupancy and the ConformalOccupancy system."""
 
+import dataclasses
 import json
 import math
 
@@ -621,6 +622,20 @@ def test_a_still_answer_is_doubtful_when_what_it_was_made_from_says_so():
     )
     assert answer_class(answer("secure"), blind, "ball") == "doubtful"
     assert answer_class(answer("secure"), blind, "panel") == "unseen"
+    # ... or one sample (seen in one frame: no velocity measured).
+    panel = TRACKS.get("panel")
+    assert panel.times.size >= 2
+    once = dataclasses.replace(panel, times=panel.times[-1:], centroids=panel.centroids[-1:])
+    glimpsed = Tracks(T_K, (once, TRACKS.get("ball")))
+    assert answer_class(answer("secure"), glimpsed, "ball") == "doubtful"
+    # An answer's own object seen once is still (a single fixture seen again after a gap:
+    # its rules need no velocity to tell it lies on the floor).
+    ball = TRACKS.get("ball")
+    alone = Tracks(
+        T_K, (dataclasses.replace(ball, times=ball.times[-1:], centroids=ball.centroids[-1:]),)
+    )
+    single = EventPrediction(T_K, (ObjectEvent("ball", "secure", "displacement", None, rest),))
+    assert answer_class(single, alone, "ball") == "still"
     # A moving answer stays moving whatever the tracks say.
     assert answer_class(PREDICTION, blind, "ball") == "moving"
 
