@@ -53,6 +53,6 @@ benchmark: $(VENV)/.installed assets
 	MUJOCO_GL=egl $(VENV)/bin/pss-drake benchmark --methods plain_cbf backup_cbf pss pss_no_conformal pss_oracle omnivla --workers 2 --out out/benchmark
 	$(VENV)/bin/pss-drake summarize out/benchmark
 
-# The shipped conformal calibration (1390 trajectories, ~65 min on 2 cores) and its coverage.
+# The shipped conformal calibration (1480 trajectories, ~60 min on 2 cores) and its coverage.
 calibrate: $(VENV)/.installed assets
 	MUJOCO_GL=egl $(VENV)/bin/pss-drake calibrate --workers 2 --coverage --out models/calibration.json
