@@ -47,14 +47,17 @@ asleep, by touching group (in contact, or one above the other within ``stack_gap
 group keeps its pose until something awake touches it, then wakes as a whole (one MuJoCo
 sleep cycle): the rebuilt stack only approximates the real one, and left awake it swayed by
 itself, which made every standing stack "moving"; an object no rollout woke is answered
-``secure``, any other ``uncertain``. It is rolled out for 2.5 s from the
-tracked velocities (a sphere on the floor rolls without slipping) under ``n_hypotheses``
-sampled hypotheses (per-object mass factors, one friction coefficient, per-object speed and
-heading perturbations; the generator is seeded from ``t_k``, so the same request gets the
-same answer), and each object's answer is the mean displacement of its body at dt = 0.5 ...
-2.5 s. An object whose latest sample is older than ``t_k`` (pipeline lag, or out of view)
-starts where the forecast will put it at ``t_k``
-(:func:`~pss_drake.motion.reference_centre`: carried on at its measured planar velocity).
+``secure``, any other ``uncertain``. It is rolled out to ``t_k`` + 2.5 s from the tracked
+velocities (a sphere on the floor rolls without slipping) under ``n_hypotheses`` sampled
+hypotheses (per-object mass factors, one friction coefficient, per-object speed and heading
+perturbations; the generator is seeded from ``t_k``, so the same request gets the same
+answer), and each object's answer is the mean displacement of its body at dt = 0.5 ... 2.5 s
+from where the forecast takes it to be at ``t_k``
+(:func:`~pss_drake.motion.reference_centre`: a stale sample carried on at its measured planar
+velocity; the placed centre for an object rebuilt there). A moving object whose latest
+sample is older than ``t_k`` (pipeline lag, or out of view) is not started there: the
+rollout begins up to ``motion.carry_on`` s before ``t_k`` with it where it was seen, so that
+what it strikes in that time is struck (:func:`_lagged_start`).
 
 Anything unusable (an object without a track, never seen, a NaN centroid or velocity, an
 unsupported shape, a simulation that diverges) gives an invalid prediction with a reason;
