@@ -332,7 +332,7 @@ def test_fallen_slab_lies_still(predictor):
     pred = predictor.predict(request(2.0, "dominoes", [track], [slab]))
     assert pred.valid, pred.reason
     assert np.abs(pred.event("slab").displacements[:, 1:]).max() < 0.03
-    centres, quats, _ = _poses([slab], centre[-1:], np.zeros((1, 3)), RolloutConfig())
+    centres, quats, _, _ = _poses([slab], centre[-1:], np.zeros((1, 3)), RolloutConfig())
     assert centres[0, 2] == pytest.approx(0.05)  # lying on its broad face, not stood up
     assert not np.allclose(quats[0], [1.0, 0.0, 0.0, 0.0])
 
@@ -497,7 +497,7 @@ def test_an_object_where_it_was_placed_is_rebuilt_in_its_placed_pose():
     cfg = RolloutConfig()
     still = np.zeros((1, 3))
     # Seen at rest 5 cm above where it was placed (a partial view): at its placed pose.
-    centres, quats, half = _poses([box], np.array([[1.01, 0.49, 0.17]]), still, cfg)
+    centres, quats, half, _ = _poses([box], np.array([[1.01, 0.49, 0.17]]), still, cfg)
     np.testing.assert_allclose(centres[0], box.placed)
     np.testing.assert_allclose(quats[0], quat)
     # Its world-axis half extents are the turned box's bounding box.
@@ -505,7 +505,7 @@ def test_an_object_where_it_was_placed_is_rebuilt_in_its_placed_pose():
     np.testing.assert_allclose(half[0], [0.21 * c + 0.08 * s, 0.21 * s + 0.08 * c, 0.12])
     # Moved away, or moving, it is rebuilt upright at yaw 0 where it is tracked.
     for centre, velocity in (([1.4, 0.5, 0.12], still), ([1.01, 0.5, 0.12], [[0.3, 0, 0]])):
-        centres, quats, _ = _poses([box], np.array([centre]), np.array(velocity), cfg)
+        centres, quats, _, _ = _poses([box], np.array([centre]), np.array(velocity), cfg)
         np.testing.assert_allclose(centres[0, :2], centre[:2])
         np.testing.assert_allclose(quats[0], [1.0, 0.0, 0.0, 0.0])
 

@@ -506,21 +506,27 @@ LYING_AXES = ((0, 1, 2), (0, 2, 1), (2, 1, 0))
 """World (x, y, z) half extents of each orientation, as indices into the local ones."""
 
 
+def _at_rest(velocities: np.ndarray, cfg: RolloutConfig) -> np.ndarray:
+    """Which objects (n,) bool are tracked slower than :attr:`RolloutConfig.rest_speed`."""
+    return np.linalg.norm(velocities, axis=1) < cfg.rest_speed
+
+
 def _unmoved(
     inventory: Sequence[SceneObject],
     centres: np.ndarray,
     velocities: np.ndarray,
     cfg: RolloutConfig,
 ) -> np.ndarray:
-    """Which objects are where the inventory placed them, at rest (n,) bool: slower than
-    :attr:`RolloutConfig.rest_speed`, centre within :attr:`RolloutConfig.placed_tolerance` of
-    the placed one, and the placed orientation known."""
-    out = np.zeros(len(inventory), dtype=bool)
+    """Which objects are where the inventory placed them, at rest (n,) bool: at rest
+    (:func:`_at_rest`), centre within :attr:`RolloutConfig.placed_tolerance` of the placed
+    one, and the placed orientation known."""
+    out = _at_rest(velocities, cfg)
     for i, obj in enumerate(inventory):
         if obj.placed is None or obj.placed_quat is None:
+            out[i] = False
             continue
         near = np.linalg.norm(centres[i] - np.asarray(obj.placed, dtype=float))
-        out[i] = near <= cfg.placed_tolerance and np.linalg.norm(velocities[i]) < cfg.rest_speed
+        out[i] &= near <= cfg.placed_tolerance
     return out
 
 
@@ -529,9 +535,9 @@ def _poses(
     centres: np.ndarray,
     velocities: np.ndarray,
     cfg: RolloutConfig,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Start centres (n, 3), orientations (n, 4) and world-axis half extents (n, 3) of the
-    rebuilt objects.
+    rebuilt objects, and which of them start at their placed pose (n,) bool.
 
     An object that has not moved (:func:`_unmoved`) starts at its placed pose. Any other is
     upright at yaw 0, except a box whose centre is too low to stand upright: it lies in the
@@ -569,7 +575,7 @@ def _poses(
                 out[i, 2] = support + half[i, 2]
         out[i, 2] = max(out[i, 2], half[i, 2])  # never start inside the floor
         placed.append(int(i))
-    return out, quats, half
+    return out, quats, half, unmoved
 
 
 def _build_model(
@@ -687,7 +693,7 @@ def _lagged_start(
     farther back along its velocity (the one carried longest at its latest sample), and runs
     through the lag before the answer's times: the carry-on goes through the world's physics.
     Objects at rest start where they are."""
-    moving = np.linalg.norm(velocities, axis=1) >= cfg.rest_speed
+    moving = ~_at_rest(velocities, cfg)
     carried = np.array(
         [
             min(sample_age(request.tracks.get(obj.object_id), request.t_k), cfg.motion.carry_on)
@@ -715,16 +721,17 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
         ]
     )
     start, lag = _lagged_start(request, seen, velocities, cfg)
-    centres, quats, half = _poses(inventory, start, velocities, cfg)
+    centres, quats, half, unmoved = _poses(inventory, start, velocities, cfg)
     # Answers are displacements from where the forecast starts each object (the tracked
     # centre), but from the placed centre for one rebuilt there (its centroid's bias is no
     # motion).
-    origin = np.where(_unmoved(inventory, start, velocities, cfg)[:, None], centres, seen)
+    origin = np.where(unmoved[:, None], centres, seen)
     model = _build_model(inventory, centres, quats, cfg)
     data = mujoco.MjData(model)
     bodies = np.array([model.body(obj.object_id).id for obj in inventory])
-    at_rest = np.linalg.norm(velocities, axis=1) < cfg.rest_speed
-    at_rest, groups = _sleep_at_rest(model, data, bodies, at_rest, centres, half, cfg)
+    at_rest, groups = _sleep_at_rest(
+        model, data, bodies, _at_rest(velocities, cfg), centres, half, cfg
+    )
     mass0 = model.body_mass.copy()
     inertia0 = model.body_inertia.copy()
     n = len(inventory)
