@@ -44,11 +44,9 @@ from pss_drake.calibration_runs import (
 )
 from pss_drake.conformal import (
     DELTA,
-    CalibrationError,
     CalibrationSet,
-    Coverage,
     calibrate_set,
-    clopper_pearson,
+    coverage_of_counts,
     coverage_of_scores,
     scores,
     split_by_class,
@@ -69,6 +67,8 @@ TRAJECTORY_FORMAT = 5
 (:func:`~pss_drake.conformal.answer_class`). Format 4 also had a class ``stale`` (a still
 answer of an object last measured more than 0.5 s before), a part of ``still``: such a file
 is read as format 5, its stale answers as still (:data:`STALE_IN_FORMAT_4`)."""
+FORMAT_WITH_STALE = 4
+"""The earlier layout still read: its class ``stale`` is read as still."""
 STALE_IN_FORMAT_4 = 4
 """The class index of ``stale`` in a format-4 trajectory."""
 CASES_PER_SCENARIO = 10
@@ -202,7 +202,7 @@ def load_trajectory(path: Path) -> tuple[np.ndarray | None, np.ndarray | None, d
     them)."""
     with np.load(path) as f:
         meta = json.loads(str(f["meta"]))
-        if meta.get("format") not in (4, TRAJECTORY_FORMAT):
+        if meta.get("format") not in (FORMAT_WITH_STALE, TRAJECTORY_FORMAT):
             raise ValueError(
                 f"{path} is a calibration trajectory of format {meta.get('format', 1)}, this "
                 f"code reads format {TRAJECTORY_FORMAT} (with its event classes); delete the "
@@ -211,7 +211,7 @@ def load_trajectory(path: Path) -> tuple[np.ndarray | None, np.ndarray | None, d
         if meta.get("error"):
             return None, None, meta
         classes = np.asarray(f["classes"])
-        if meta["format"] == 4:
+        if meta["format"] == FORMAT_WITH_STALE:
             classes = np.where(classes == STALE_IN_FORMAT_4, 0, classes)
         return np.asarray(f["errors"], dtype=float), classes, meta
 
@@ -361,8 +361,7 @@ def held_out_coverage(
         per[s] = coverage_of_scores(
             scores(errors, part.sigma, part.index_set.mask), part.q_hat, confidence
         )
-    n, k = sum(c.n for c in per.values()), sum(c.covered for c in per.values())
-    if n == 0:
-        raise CalibrationError("held-out coverage needs at least one test trajectory")
-    overall = Coverage(n, k, k / n, *clopper_pearson(k, n, confidence), confidence)
+    overall = coverage_of_counts(
+        sum(c.covered for c in per.values()), sum(c.n for c in per.values()), confidence
+    )
     return CoverageReport(overall, per)

@@ -612,14 +612,18 @@ def empirical_coverage(
     return coverage_of_scores(scores(test_errors, sigma, mask), q_hat, confidence)
 
 
+def coverage_of_counts(covered: int, n: int, confidence: float = 0.95) -> Coverage:
+    """``covered`` of ``n`` test trajectories covered, with a Clopper–Pearson interval."""
+    if n == 0:
+        raise CalibrationError("empirical coverage needs at least one test trajectory")
+    lower, upper = clopper_pearson(covered, n, confidence)
+    return Coverage(int(n), int(covered), covered / n, lower, upper, confidence)
+
+
 def coverage_of_scores(r: np.ndarray, q_hat: float, confidence: float = 0.95) -> Coverage:
     """Fraction of test scores ``r`` at most ``q_hat``, with a Clopper–Pearson interval."""
     r = np.asarray(r, dtype=float).ravel()
-    if r.size == 0:
-        raise CalibrationError("empirical_coverage needs at least one test trajectory")
-    k = int(np.count_nonzero(r <= q_hat))
-    lower, upper = clopper_pearson(k, r.size, confidence)
-    return Coverage(int(r.size), k, k / r.size, lower, upper, confidence)
+    return coverage_of_counts(int(np.count_nonzero(r <= q_hat)), r.size, confidence)
 
 
 # ----------------------------------------------------------------------------- calibration
@@ -845,8 +849,7 @@ def calibrate_set(
         cal = np.asarray(cal_errors[name], dtype=float).reshape(-1, *index_set.shape)
         r[name] = scores(cal, sigma[name], index_set.mask)
         n_train[name] = train.shape[0]
-    if quantile not in QUANTILES:
-        raise CalibrationError(f"unknown quantile {quantile!r}; choose from {QUANTILES}")
+    # (CalibrationSet checks the quantile's name, and each part's q_hat against the scores.)
     if quantile == "joint":
         q = q_hat(np.concatenate(list(r.values())), delta)
     else:
