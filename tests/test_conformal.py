@@ -65,6 +65,11 @@ def _track(object_id, center, velocity=(0.0, 0.0, 0.0), extent=(1.16, 0.46, 0.07
     )
 
 
+def _seen_once(track):
+    """``track`` with only its latest sample (no velocity measured)."""
+    return dataclasses.replace(track, times=track.times[-1:], centroids=track.centroids[-1:])
+
+
 def _never_seen(object_id):
     return ObjectTrack(
         object_id, np.zeros(0), np.zeros((0, 3)), np.full(3, np.nan), np.zeros(3), False, np.nan
@@ -625,15 +630,11 @@ def test_a_still_answer_is_doubtful_when_what_it_was_made_from_says_so():
     # ... or one sample (seen in one frame: no velocity measured).
     panel = TRACKS.get("panel")
     assert panel.times.size >= 2
-    once = dataclasses.replace(panel, times=panel.times[-1:], centroids=panel.centroids[-1:])
-    glimpsed = Tracks(T_K, (once, TRACKS.get("ball")))
+    glimpsed = Tracks(T_K, (_seen_once(panel), TRACKS.get("ball")))
     assert answer_class(answer("secure"), glimpsed, "ball") == "doubtful"
     # An answer's own object seen once is still (a single fixture seen again after a gap:
     # its rules need no velocity to tell it lies on the floor).
-    ball = TRACKS.get("ball")
-    alone = Tracks(
-        T_K, (dataclasses.replace(ball, times=ball.times[-1:], centroids=ball.centroids[-1:]),)
-    )
+    alone = Tracks(T_K, (_seen_once(TRACKS.get("ball")),))
     single = EventPrediction(T_K, (ObjectEvent("ball", "secure", "displacement", None, rest),))
     assert answer_class(single, alone, "ball") == "still"
     # A moving answer stays moving whatever the tracks say.

@@ -1,5 +1,6 @@
 """Object tracking: centre, extent and velocity from rendered frames; misses; the system."""
 
+import dataclasses
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -172,10 +173,9 @@ def test_a_ball_partly_hidden_is_fitted_to_its_centre(world):
     model, data, renderer = world
     box, ball = np.array([1.6, 0.0, 0.45]), np.array([2.2, 0.25, 0.45])
     frame = renderer.render(scene_state(model, data, box, ball), time=0.0, rgb=False)
-    fitted = measure(frame, shape_priors(OBJECTS))
-    no_fit = (shape_priors(OBJECTS)[BOX], ShapePrior.from_object(OBJECTS[BALL]))
-    no_fit = (no_fit[0], ShapePrior(no_fit[1].volume, no_fit[1].offset_range, no_fit[1].diameter))
-    surface = measure(frame, no_fit)
+    priors = shape_priors(OBJECTS)
+    fitted = measure(frame, priors)
+    surface = measure(frame, (priors[BOX], dataclasses.replace(priors[BALL], sphere_radius=0.0)))
     assert fitted.seen[BALL]
     assert np.linalg.norm(fitted.centroids[BALL] - ball) < 0.015, fitted.centroids[BALL] - ball
     assert np.linalg.norm(surface.centroids[BALL] - ball) > 0.03, surface.centroids[BALL] - ball
