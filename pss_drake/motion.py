@@ -44,7 +44,8 @@ the plane at every node (:attr:`MotionConfig.displacement_in_plane`).
 *Where the object is at t_k* (:func:`reference_centre`): its latest tracked centre, which may
 be older than ``t_k`` (the camera-tracker pipeline lags a frame or two; an object out of view
 keeps its last sample), carried on at the measured planar velocity for up to
-:attr:`MotionConfig.carry_on` s (optionally, a sphere rolling on the floor for as long as it
+:attr:`MotionConfig.carry_on` s, or until it lands if it was seen falling
+(:attr:`MotionConfig.land_speed`) (optionally, a sphere rolling on the floor for as long as it
 has been out of view, :attr:`MotionConfig.roll_on`); an object not seen yet is where the
 inventory placed it. Every backend's answer is relative to this centre.
 """
@@ -111,6 +112,13 @@ class MotionConfig:
     """A displaced object occupies the plane at every node (see the module docstring)."""
     carry_on: float = 0.5
     """A stale centre is carried on at its planar velocity for up to this long [s]."""
+    land_speed: float | None = 0.5
+    """... but a box or sphere last seen falling faster than this [m/s] is carried on only
+    until it would reach the floor, at its lowest resting height, under gravity
+    (:func:`landing_time`): its planar velocity is that of a topple or a fall, which ends
+    when it lands (None: always the whole carry). Replayed on the stack and chain pilots, the
+    whole carry put fallen blocks and a slab 0.7-0.9 m past where they came to rest, the
+    latest sample 0.1-0.25 m."""
     roll_on: bool = False
     """A sphere on the floor is carried on for its whole time out of view (off by default: a
     velocity fitted as a ball bounces off a stack is no guide for seconds)."""
@@ -309,6 +317,25 @@ def sample_age(track: ObjectTrack, t_k: float) -> float:
     return max(0.0, float(t_k - float(np.asarray(track.times)[i]))) if i >= 0 else 0.0
 
 
+def landing_time(height: float, v_z: float, obj: SceneObject, config: MotionConfig) -> float:
+    """How long a body of ``obj``'s shape with its centre at ``height`` [m], moving up at
+    ``v_z`` [m/s], falls before its centre reaches its lowest resting height above the floor
+    (half its smallest extent; a sphere's radius) [s]: 0 if it is there already; +inf for a
+    shape without known extents."""
+    size = np.asarray(obj.size, dtype=float)
+    if obj.shape == "sphere" and size.size >= 1:
+        rest = float(size[0])
+    elif obj.shape == "box" and size.size == 3:
+        rest = 0.5 * float(size.min())
+    else:
+        return float("inf")
+    drop = height - config.floor_height - rest
+    if drop <= 0.0:
+        return 0.0
+    g = config.gravity
+    return float((v_z + np.sqrt(v_z * v_z + 2.0 * g * drop)) / g)
+
+
 def reference_centre(
     track: ObjectTrack,
     t_k: float,
@@ -330,6 +357,8 @@ def reference_centre(
     if age == 0.0 or velocity.shape != (3,) or not np.all(np.isfinite(velocity)):
         return center
     carried = min(age, config.carry_on)
+    if obj is not None and config.land_speed is not None and velocity[2] < -config.land_speed:
+        carried = min(carried, landing_time(center[2], velocity[2], obj, config))
     if config.roll_on and obj is not None and obj.shape == "sphere" and len(obj.size) >= 1:
         radius = float(obj.size[0])
         if abs(center[2] - config.floor_height - radius) <= config.floor_tolerance:

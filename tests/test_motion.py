@@ -14,6 +14,7 @@ from pss_drake.motion import (
     disk_nodes,
     forecast,
     half_height,
+    landing_time,
     mechanism_future_times,
     reference_centre,
 )
@@ -304,6 +305,33 @@ def test_a_ball_rolling_out_of_view_is_carried_on_and_a_box_is_not():
     held = reference_centre(track("ball", 0.15), 4.0, ball)  # the default caps every object
     np.testing.assert_allclose(held, [0.5, 0.25, 0.15])
     assert reference_centre(track("ball", 0.15), 0.5, ball) is None  # nothing seen by then
+
+
+def test_a_box_seen_falling_is_carried_on_only_until_it_lands():
+    slab = SceneObject("slab", "slab", 0.6, shape="box", size=(0.24, 0.1, 1.1))
+
+    def falling(z, v):
+        return ObjectTrack(
+            "slab", np.array([1.0]), np.array([[0.0, 0.0, z]]), np.full(3, 0.3), np.array(v), True, 1.0
+        )
+
+    # Seen toppling, already at its lowest resting height (0.05 m): not carried at all.
+    landed = reference_centre(falling(0.05, [0.0, -1.8, -2.3]), 2.0, slab)
+    np.testing.assert_allclose(landed, [0.0, 0.0, 0.05])
+    # Seen 0.4 m up, falling at 1 m/s: carried on until its centre is 0.05 m up.
+    t_land = landing_time(0.4, -1.0, slab, MotionConfig())
+    assert 0.4 - 1.0 * t_land - 0.5 * GRAVITY * t_land**2 == pytest.approx(0.05)
+    assert 0.0 < t_land < 0.5
+    up = reference_centre(falling(0.4, [0.0, -1.8, -1.0]), 2.0, slab)
+    np.testing.assert_allclose(up, [0.0, -1.8 * t_land, 0.4])
+    # Without the rule (or moving slower than land_speed) the whole carry.
+    whole = reference_centre(falling(0.05, [0.0, -1.8, -2.3]), 2.0, slab, MotionConfig(land_speed=None))
+    np.testing.assert_allclose(whole, [0.0, -0.9, 0.05])
+    sliding = reference_centre(falling(0.05, [0.0, -1.8, -0.2]), 2.0, slab)
+    np.testing.assert_allclose(sliding, [0.0, -0.9, 0.05])
+    ball = SceneObject("ball", "ball", 0.15, shape="sphere", size=(0.15,))
+    assert landing_time(0.15, -1.0, ball, MotionConfig()) == 0.0
+    assert landing_time(1.0, -1.0, SceneObject("x", "x", 0.2, shape="mesh"), MotionConfig()) == np.inf
 
 
 def test_an_object_not_seen_yet_is_where_the_inventory_placed_it():
