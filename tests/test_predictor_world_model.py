@@ -332,9 +332,57 @@ def test_fallen_slab_lies_still(predictor):
     pred = predictor.predict(request(2.0, "dominoes", [track], [slab]))
     assert pred.valid, pred.reason
     assert np.abs(pred.event("slab").displacements[:, 1:]).max() < 0.03
+    assert pred.event("slab").attachment_state == "grounded"  # nothing left to fall
     centres, quats, _, _ = _poses([slab], centre[-1:], np.zeros((1, 3)), RolloutConfig())
     assert centres[0, 2] == pytest.approx(0.05)  # lying on its broad face, not stood up
     assert not np.allclose(quats[0], [1.0, 0.0, 0.0, 0.0])
+
+
+def test_a_standing_slab_is_secure_not_grounded(predictor):
+    slab = SceneObject("slab", "slab", radius=0.6, shape="box", size=(0.24, 0.10, 1.1))
+    times = np.arange(1.0, 2.0 + 1e-9, 0.05)
+    track = make_track("slab", times, np.tile([1.2, 0.6, 0.55], (times.size, 1)), [0.24, 0.1, 1.1], [0] * 3)
+    pred = predictor.predict(request(2.0, "dominoes", [track], [slab]))
+    assert pred.valid, pred.reason
+    assert pred.event("slab").attachment_state == "secure"  # it may still topple
+
+
+def _lost_falling_box(t_k=2.5):
+    """A block last seen at 1.0 s falling off a stack (0.4 m up, 1.5 m/s sideways), out of
+    view since."""
+    block = SceneObject("block", "block", 0.3, shape="box", size=(0.43, 0.16, 0.24), mass=0.3)
+    times = np.arange(0.8, 1.0 + 1e-9, 0.05)
+    v = np.array([0.0, -1.5, -2.0])
+    path = np.array([1.0, 0.5, 0.4]) + (times - 1.0)[:, None] * v
+    return request(t_k, "stack", [make_track("block", times, path, [0.4, 0.2, 0.3], v)], [block])
+
+
+def test_a_box_last_seen_falling_long_ago_has_come_to_rest():
+    # Restarted at every later t_k with the velocity it fell with, it was answered "moving"
+    # while it lay still. Taken at rest, dropped where the carry-on left it, it is still,
+    # and the answer says its pose is assumed (uncertain).
+    answer = WorldModelPredictor().predict(_lost_falling_box())
+    assert answer.valid, answer.reason
+    event = answer.event("block")
+    assert np.linalg.norm(event.displacements[:, 1:3], axis=1).max() < 0.05
+    assert event.attachment_state == "uncertain"
+    replayed = WorldModelPredictor(
+        config=WorldModelConfig(rollout=RolloutConfig(lost=False))
+    ).predict(_lost_falling_box())
+    assert np.linalg.norm(replayed.event("block").displacements[-1, 1:3]) > 0.05
+    # Seen 0.3 s ago it is not lost: the rollout carries it on through its fall.
+    recent = WorldModelPredictor().predict(_lost_falling_box(t_k=1.3))
+    assert recent.event("block").attachment_state == "uncertain"
+    assert np.linalg.norm(recent.event("block").displacements[-1, 1:3]) > 0.05
+
+
+def test_a_dropped_box_lies_on_its_largest_face_on_the_support_below():
+    block = SceneObject("block", "block", 0.3, shape="box", size=(0.43, 0.16, 0.24))
+    centres, _, half, _ = _poses(
+        [block], np.array([[1.0, 0.0, 0.7]]), np.zeros((1, 3)), RolloutConfig(), dropped=[True]
+    )
+    assert half[0, 2] == pytest.approx(0.08)
+    assert centres[0, 2] == pytest.approx(0.08)  # on the floor, however far it was above
 
 
 def test_an_object_not_seen_yet_is_taken_at_its_placed_centre(predictor):
@@ -400,10 +448,12 @@ def test_a_stack_seen_at_rest_stays_put_until_something_touches_it(predictor):
     # sure of it.
     still = predictor.predict(_overhanging_stack())
     assert still.valid, still.reason
-    for object_id in ("lower", "upper"):
+    # The lower box stands on the floor on a face no lower than its others: grounded; the
+    # upper one could still fall: secure.
+    for object_id, state in (("lower", "grounded"), ("upper", "secure")):
         event = still.event(object_id)
         assert np.abs(event.displacements[:, 1:]).max() < 1e-6, object_id
-        assert event.attachment_state == "secure"
+        assert event.attachment_state == state, object_id
     # A ball rolling away, never near, leaves it so.
     passing = predictor.predict(_overhanging_stack(ball_velocity=(1.0, 0.0, 0.0)))
     assert np.abs(passing.event("upper").displacements[:, 1:]).max() < 1e-6

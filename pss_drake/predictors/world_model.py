@@ -47,7 +47,11 @@ asleep, by touching group (in contact, or one above the other within ``stack_gap
 group keeps its pose until something awake touches it, then wakes as a whole (one MuJoCo
 sleep cycle): the rebuilt stack only approximates the real one, and left awake it swayed by
 itself, which made every standing stack "moving"; an object no rollout woke is answered
-``secure``, any other ``uncertain``. It is rolled out to ``t_k`` + 2.5 s from the tracked
+``secure`` (``grounded`` if it lies on the floor with nothing left to fall, like a fallen
+slab: :attr:`RolloutConfig.grounded_height`), any other ``uncertain``. An object last seen
+moving more than ``motion.carry_on`` s before ``t_k`` is *lost*: a box's velocity is long
+past, so it is taken to have come to rest where the carry-on left it, dropped onto the
+support below, and answered ``uncertain`` (:attr:`RolloutConfig.lost`; a sphere rolls on). It is rolled out to ``t_k`` + 2.5 s from the tracked
 velocities (a sphere on the floor rolls without slipping) under ``n_hypotheses`` sampled
 hypotheses (per-object mass factors, one friction coefficient, per-object speed and heading
 perturbations; the generator is seeded from ``t_k``, so the same request gets the same
@@ -275,6 +279,21 @@ class RolloutConfig:
     camera sees of it (up to ~8 cm up, for the top box of a stack seen from below its top), and
     its yaw cannot be measured from a world-axis extent; rebuilt upright at yaw 0, a stack turned
     toward a ball took the strike on its narrow end and did not tip."""
+    lost: bool = True
+    """A box last seen moving more than ``motion.carry_on`` s before ``t_k`` (out of view,
+    or seen only in partial views since) is taken to have come to rest where the carry-on
+    left it: dropped onto the support below, lying on its largest face, and answered
+    ``uncertain``. Its velocity was fitted mid-fall or mid-tumble, and boxes stop within a
+    second of landing; restarted with that velocity at every later ``t_k``, a fallen block
+    was answered "moving 0.3-1 m" for the rest of the episode while it lay still (block ages
+    to 7 s). A sphere keeps its velocity (it rolls on): taken at rest, the stack's ball lost
+    from view on its way in was answered resting short of the stack it struck (training
+    errors of the standing target's still answers rose from 0.07 to 1.9 m)."""
+    grounded_height: float = 0.1
+    """An object at rest on the floor whose centre is within this of its lowest resting
+    height (a box on its largest face, or near it; a sphere on the floor) has nothing left
+    to fall: asleep through every rollout it is answered ``grounded``, not ``secure``, m. A
+    standing domino or a block on a stack still holds its fall; debris does not."""
     stack_gap: float = 0.1
     """Objects at rest one above the other (footprints overlapping) with a vertical gap up to
     this belong to one touching group even where they do not touch in the rebuild, m. A partial
@@ -535,23 +554,31 @@ def _poses(
     centres: np.ndarray,
     velocities: np.ndarray,
     cfg: RolloutConfig,
+    dropped: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Start centres (n, 3), orientations (n, 4) and world-axis half extents (n, 3) of the
     rebuilt objects, and which of them start at their placed pose (n,) bool.
 
-    An object that has not moved (:func:`_unmoved`) starts at its placed pose. Any other is
+    An object that has not moved (:func:`_unmoved`) starts at its placed pose. A ``dropped``
+    box (n,) bool (:attr:`RolloutConfig.lost`) lies on its largest face. Any other is
     upright at yaw 0, except a box whose centre is too low to stand upright: it lies in the
     resting orientation whose half height is closest to its centre's height. Then, lowest
     first, slow objects near a support (the floor, or the top of an object below whose
-    footprint overlaps theirs) are set onto it.
+    footprint overlaps theirs) are set onto it, and dropped ones onto the highest support
+    below them, however far.
     """
     local = np.array([_half_extents(o) for o in inventory])
     out = np.array(centres, dtype=float)
     quats = np.tile(LYING_QUATS[0], (len(inventory), 1))
     half = local.copy()
-    unmoved = _unmoved(inventory, out, velocities, cfg)
+    dropped = np.zeros(len(inventory), bool) if dropped is None else np.asarray(dropped, bool)
+    unmoved = _unmoved(inventory, out, velocities, cfg) & ~dropped
     for i, obj in enumerate(inventory):
-        if unmoved[i]:
+        if dropped[i] and obj.shape == "box":
+            k = int(np.argmin([local[i, axes[2]] for axes in LYING_AXES]))
+            quats[i] = LYING_QUATS[k]
+            half[i] = local[i, list(LYING_AXES[k])]
+        elif unmoved[i]:
             out[i] = obj.placed
             quats[i] = obj.placed_quat
             rotation = np.zeros(9)
@@ -564,14 +591,14 @@ def _poses(
     placed: list[int] = []
     for i in np.argsort(out[:, 2] - half[:, 2]):
         bottom = out[i, 2] - half[i, 2]
-        if abs(velocities[i, 2]) < cfg.snap_speed:
+        if dropped[i] or abs(velocities[i, 2]) < cfg.snap_speed:
             support = 0.0
             for j in placed:
                 top = out[j, 2] + half[j, 2]
                 overlaps = np.all(np.abs(out[i, :2] - out[j, :2]) < half[i, :2] + half[j, :2])
                 if overlaps and top <= bottom + cfg.snap_tolerance:
                     support = max(support, top)
-            if abs(bottom - support) <= cfg.snap_tolerance:
+            if dropped[i] or abs(bottom - support) <= cfg.snap_tolerance:
                 out[i, 2] = support + half[i, 2]
         out[i, 2] = max(out[i, 2], half[i, 2])  # never start inside the floor
         placed.append(int(i))
@@ -679,6 +706,27 @@ def _link_sleeping_groups(
         data.tree_asleep[members] = np.roll(members, -1)
 
 
+def _lost(request: PredictionRequest, velocities: np.ndarray, cfg: RolloutConfig) -> np.ndarray:
+    """Which objects (n,) bool are boxes last seen moving more than ``motion.carry_on`` s
+    before ``t_k`` (:attr:`RolloutConfig.lost`)."""
+    ages = np.array(
+        [sample_age(request.tracks.get(o.object_id), request.t_k) for o in request.inventory]
+    )
+    boxes = np.array([o.shape == "box" for o in request.inventory])
+    stale = ages > cfg.motion.carry_on + SAME_TIME
+    return stale & boxes & ~_at_rest(velocities, cfg) & cfg.lost
+
+
+def _grounded(
+    inventory: Sequence[SceneObject], centres: np.ndarray, half: np.ndarray, cfg: RolloutConfig
+) -> np.ndarray:
+    """Which rebuilt objects (n,) bool rest on the floor within
+    :attr:`RolloutConfig.grounded_height` of their lowest resting height."""
+    lowest = np.array([np.min(_half_extents(o)) for o in inventory])
+    on_floor = centres[:, 2] - half[:, 2] <= cfg.snap_tolerance
+    return on_floor & (centres[:, 2] - lowest <= cfg.grounded_height)
+
+
 def _lagged_start(
     request: PredictionRequest, seen: np.ndarray, velocities: np.ndarray, cfg: RolloutConfig
 ) -> tuple[np.ndarray, float]:
@@ -720,8 +768,11 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
             for obj in inventory
         ]
     )
+    lost = _lost(request, velocities, cfg)
+    velocities[lost] = 0.0  # come to rest where the carry-on left it
     start, lag = _lagged_start(request, seen, velocities, cfg)
-    centres, quats, half, unmoved = _poses(inventory, start, velocities, cfg)
+    centres, quats, half, unmoved = _poses(inventory, start, velocities, cfg, dropped=lost)
+    grounded = _grounded(inventory, centres, half, cfg)
     # Answers are displacements from where the forecast starts each object (the tracked
     # centre), but from the placed centre for one rebuilt there (its centroid's bias is no
     # motion).
@@ -777,11 +828,14 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
     if not np.all(np.isfinite(mean)):
         raise PredictionFailure("the rollout diverged (non-finite positions)")
     dt = np.asarray(DISPLACEMENT_DT)
+    states = np.where(woken | lost, "uncertain", np.where(grounded, "grounded", "secure"))
     return [
         {
             "id": obj.object_id,
-            # Secure: asleep through every rollout, nothing reached it.
-            "attachment_state": "uncertain" if woken[i] else "secure",
+            # Secure (or grounded, debris on the floor): asleep through every rollout,
+            # nothing reached it; uncertain: something did, or where it came to rest is
+            # only assumed.
+            "attachment_state": str(states[i]),
             "displacements": np.column_stack([dt, mean[:, i]]).round(4).tolist(),
             "motion": f"mean of {cfg.n_hypotheses} MuJoCo rollouts",
         }
