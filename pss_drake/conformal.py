@@ -16,8 +16,8 @@ horizon, or, in a class-split set, an answer of the other class); entries past t
 are ignored.
 
 The paper's sigma depends on the index only. pss-drake's may also depend on what the answer
-says of the object, still, moving or not measured yet (:func:`event_class`,
-:func:`answer_class`): the object ids of a class-split index set are keys ``object@class``
+says of the object, still, moving, not measured yet, doubtful or grounded
+(:func:`event_class`, :func:`answer_class`): the object ids of a class-split index set are keys ``object@class``
 (:func:`class_keys`, :func:`split_by_class`), and the occupancy looks sigma up under the
 class of the answer it draws.
 
@@ -92,15 +92,16 @@ The nodes next to a disk node carry real disks (:func:`~pss_drake.motion.disk_no
 interpolated disk only moves towards the parked centre while the object is high."""
 CALIBRATION_SCHEMA = "pss-drake-calibration"
 """The ``schema`` field of a calibration file."""
-CALIBRATION_VERSION = 3
+CALIBRATION_VERSION = 4
 """The version of the calibration file layout this code reads and writes (3: the event
-class ``doubtful``, and the ``quantile``: joint or per part)."""
+class ``doubtful``, and the ``quantile``: joint or per part; 4: the event class
+``grounded``)."""
 _INF = "inf"
 """+∞ in a calibration file (JSON has no infinity)."""
 SHIPPED_CALIBRATION = "calibration.json"
 """The calibration the ``pss`` method uses, package data of :mod:`pss_drake.models`, made by
 ``pss-drake calibrate --out models/calibration.json``."""
-EVENT_CLASSES = ("still", "moving", "unseen", "doubtful")
+EVENT_CLASSES = ("still", "moving", "unseen", "doubtful", "grounded")
 """What an answer says of an object, and whether what it was made from accounts for it
 (:func:`event_class`, :func:`answer_class`); a class-split index set keeps one sigma row per
 object and class (:func:`class_key`)."""
@@ -359,7 +360,13 @@ def answer_class(prediction: EventPrediction, tracks: Tracks, object_id: str) ->
     ``tracks`` has fewer than two samples (no sample yet, or one: no measured velocity), so
     the answer cannot account for what that one may do (the stack's ball rolling in
     unresolved; the chain's ball seen in one frame, then out of view while it strikes the
-    first slab); ``"still"`` otherwise.
+    first slab); a sure still displacement forecast of an object ``grounded`` (debris lying
+    on the floor, with nothing left to fall) is ``"grounded"``; ``"still"`` otherwise.
+
+    The grounded row keeps fallen slabs and blocks, which only tracking error can move,
+    apart from standing ones, which a strike the rollouts missed topples by a metre: in one
+    still row, every slab lying across the route got the standing slabs' 0.8-1.1 m radius.
+    The ceiling's fallen panel (a ``rest`` answer, no displacement forecast) stays still.
 
     A standing stack whose ball passes it answers still, a stack the ball strikes (in the
     rollout) doubtful. (A class for still answers of objects out of view was tried: with 30
@@ -377,6 +384,8 @@ def answer_class(prediction: EventPrediction, tracks: Tracks, object_id: str) ->
         if other.object_id != object_id
     ):
         return "doubtful"
+    if event.mechanism == DISPLACEMENT and event.attachment_state == "grounded":
+        return "grounded"
     return "still"
 
 
@@ -465,8 +474,32 @@ def _in_set(mask: np.ndarray | None, shape: tuple[int, ...]) -> np.ndarray:
     return np.broadcast_to(mask[None], shape)
 
 
+def _stand_in_rows(empty: np.ndarray, groups: Sequence[str] | None) -> list[np.ndarray]:
+    """For each row (n_rows,) the rows whose sigma an empty one takes: the non-empty rows of
+    its group, or with none (or no ``groups``) every non-empty row."""
+    labels = np.asarray(groups if groups is not None else [""] * empty.size)
+    if labels.shape != empty.shape:
+        raise CalibrationError(f"{labels.size} row groups for {empty.size} rows")
+    out = []
+    for label in labels:
+        same = np.flatnonzero((labels == label) & ~empty)
+        out.append(same if same.size else np.flatnonzero(~empty))
+    return out
+
+
+def row_groups(index_set: IndexSet) -> tuple[str, ...] | None:
+    """The event class of each row of a class-split index set (None for one not split): an
+    empty row takes the sigma of its class's other rows (:func:`sigma_table`)."""
+    if not index_set.class_split:
+        return None
+    return tuple(key.split(CLASS_SEPARATOR, 1)[1] for key in index_set.object_ids)
+
+
 def sigma_table(
-    train_errors: np.ndarray, mask: np.ndarray | None = None, pooling: str = "index"
+    train_errors: np.ndarray,
+    mask: np.ndarray | None = None,
+    pooling: str = "index",
+    groups: Sequence[str] | None = None,
 ) -> np.ndarray:
     """sigma per index: the largest finite training error, floored at :data:`SIGMA_FLOOR`.
 
@@ -483,8 +516,13 @@ def sigma_table(
     it, or inside it without any finite training error (every training trajectory left it
     uncovered), gets the largest sigma of the same object and future time (else of the
     object), a conservative extension; a row without any gets, entry by entry, the largest
-    of the other rows. Raises :class:`CalibrationError` if an index has no finite training
-    error and there is no mask, or no row has one anywhere in the set.
+    of the other rows. With ``groups`` (a label per row: :func:`row_groups`, the event class)
+    an empty row takes the largest of the other rows *of its group* (any row where its group
+    has none): no training answer filed a fallen block2 as grounded, and the largest of all
+    rows gave it the moving target's 6.9 m where the other blocks' grounded rows say 0.3-0.4 m.
+    Any such rule is a fixed function of the training set, so the guarantee holds. Raises
+    :class:`CalibrationError` if an index has no finite training error and there is no mask,
+    or no row has one anywhere in the set.
     """
     if pooling not in SIGMA_POOLINGS:
         raise CalibrationError(f"unknown sigma pooling {pooling!r}; choose from {SIGMA_POOLINGS}")
@@ -512,8 +550,12 @@ def sigma_table(
                 "no index-set row has a finite training error; add training trajectories"
             )
         # A row no training trajectory has an entry of (an object never predicted to move):
-        # the largest sigma of any row, a conservative extension.
-        largest = np.where(np.isfinite(largest), largest, largest[np.isfinite(largest)].max())
+        # the largest sigma of its group's rows (or of any row), a conservative extension.
+        empty_rows = ~np.isfinite(largest)
+        stand_in = _stand_in_rows(empty_rows, groups)
+        largest = np.array(
+            [largest[stand_in[i]].max() if empty_rows[i] else largest[i] for i in range(largest.size)]
+        )
         shape = (errors.shape[1],) + (1,) * (errors.ndim - 2)
         if pooling == "observation":
             if errors.ndim != 4:
@@ -545,8 +587,11 @@ def sigma_table(
     extension = np.where(np.isfinite(column), column, whole)
     sigma = np.where(known, sigma, np.broadcast_to(extension, sigma.shape))
     # A row no training trajectory has an entry of (a class no answer of that object had):
-    # at each entry the largest sigma of the other rows, a conservative extension.
-    sigma[empty] = sigma[~empty].max(axis=0)
+    # at each entry the largest sigma of its group's rows (or of any row), a conservative
+    # extension.
+    stand_in = _stand_in_rows(empty, groups)
+    for i in np.flatnonzero(empty):
+        sigma[i] = sigma[stand_in[i]].max(axis=0)
     return sigma
 
 
@@ -724,7 +769,7 @@ def calibrate(
     ``train_errors`` (N_train, *index_set.shape), ``cal_errors`` (N_cal, *index_set.shape) [m].
     """
     train = _as_index_array(train_errors, index_set.shape, "train_errors")
-    sigma = sigma_table(train, index_set.mask)
+    sigma = sigma_table(train, index_set.mask, groups=row_groups(index_set))
     r = scores(cal_errors, sigma, index_set.mask)
     return Calibration(
         index_set=index_set,
@@ -845,7 +890,7 @@ def calibrate_set(
         if name not in train_errors or name not in cal_errors:
             raise CalibrationError(f"part {name!r} has no training or calibration errors")
         train = _as_index_array(train_errors[name], index_set.shape, f"train_errors[{name!r}]")
-        sigma[name] = sigma_table(train, index_set.mask, pooling)
+        sigma[name] = sigma_table(train, index_set.mask, pooling, row_groups(index_set))
         cal = np.asarray(cal_errors[name], dtype=float).reshape(-1, *index_set.shape)
         r[name] = scores(cal, sigma[name], index_set.mask)
         n_train[name] = train.shape[0]

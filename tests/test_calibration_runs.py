@@ -251,8 +251,9 @@ def test_calibrate_command_end_to_end(tmp_path, capsys):
     assert paper.part("stack").index_set.object_ids[0] == "block0"
     assert paper.settings["sigma_pooling"] == "index"
     assert "--sigma index --quantile joint --no-class-split" in paper.settings["command"]
-    # Format 4 had a class "stale" (index 4), a part of still: read as still.
-    path = trajectory_path(args.dir, 1)
+    # Format 4 had a class "stale" (index 4), a part of still: a ceiling file of it is read,
+    # its stale answers as still (the ceiling has no grounded class to confuse it with).
+    path = trajectory_path(args.dir, 0)
     with np.load(path) as f:
         errors, meta = f["errors"], {**json.loads(str(f["meta"])), "format": 4}
         classes = np.asarray(f["classes"]).copy()
@@ -261,8 +262,17 @@ def test_calibrate_command_end_to_end(tmp_path, capsys):
     _, read, _ = load_trajectory(path)
     np.testing.assert_array_equal(read[0, :2], 0)
     np.testing.assert_array_equal(read[:, 2:], classes[:, 2:])
+    # A stack or dominoes file older than format 6 is refused: some of its still answers
+    # would now be grounded.
+    route = trajectory_path(args.dir, 1)
+    with np.load(route) as f:
+        meta = {**json.loads(str(f["meta"])), "format": 5}
+        assert meta["scenario"] != "ceiling"
+        np.savez_compressed(route, errors=f["errors"], classes=f["classes"], meta=json.dumps(meta))
+    with pytest.raises(ValueError, match="format 5"):
+        load_trajectory(route)
     # A trajectory file of the earlier format (no event classes) is refused, not misread.
-    old = trajectory_path(args.dir, 0)
+    old = trajectory_path(args.dir, 2)
     with np.load(old) as f:
         meta = {k: v for k, v in json.loads(str(f["meta"])).items() if k != "format"}
         np.savez_compressed(old, errors=f["errors"], meta=json.dumps(meta))

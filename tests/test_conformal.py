@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from pydrake.common.value import AbstractValue
 
 from pss_drake.conformal import (
+    row_groups,
     CALIBRATION_VERSION,
     CEILING_INDEX,
     EVENT_CLASSES,
@@ -614,7 +615,11 @@ def test_a_still_answer_is_doubtful_when_what_it_was_made_from_says_so():
         )
 
     assert answer_class(answer("secure"), TRACKS, "ball") == "still"
-    assert answer_class(answer("grounded"), TRACKS, "ball") == "still"
+    # Debris on the floor (nothing left to fall) has a row of its own ...
+    assert answer_class(answer("grounded"), TRACKS, "ball") == "grounded"
+    # ... but only for a displacement forecast: the ceiling's fallen panel stays still.
+    fallen = EventPrediction(T_K, (ObjectEvent("panel", "grounded", "rest", None, None),))
+    assert answer_class(fallen, Tracks(T_K, (TRACKS.get("panel"),)), "panel") == "still"
     # The answer is not sure of it (the world model: something touched it in a rollout).
     assert answer_class(answer("uncertain"), TRACKS, "ball") == "doubtful"
     # Another object has no sample yet: the answer cannot account for it.
@@ -626,6 +631,7 @@ def test_a_still_answer_is_doubtful_when_what_it_was_made_from_says_so():
         ),
     )
     assert answer_class(answer("secure"), blind, "ball") == "doubtful"
+    assert answer_class(answer("grounded"), blind, "ball") == "doubtful"
     assert answer_class(answer("secure"), blind, "panel") == "unseen"
     # ... or one sample (seen in one frame: no velocity measured).
     panel = TRACKS.get("panel")
@@ -667,7 +673,7 @@ def test_split_by_class_files_each_entry_under_its_answer_class():
 def test_a_class_split_calibration_looks_sigma_up_under_the_answer_class():
     keys = class_keys(("panel", "ball"))
     assert keys == tuple(f"{o}@{c}" for o in ("panel", "ball") for c in EVENT_CLASSES)
-    assert EVENT_CLASSES == ("still", "moving", "unseen", "doubtful")
+    assert EVENT_CLASSES == ("still", "moving", "unseen", "doubtful", "grounded")
     row = {c: keys.index(f"ball@{c}") for c in EVENT_CLASSES}
     cal = _calibration(object_ids=keys)
     assert cal.index_set.class_split and not _calibration().index_set.class_split
@@ -730,6 +736,29 @@ def test_row_pooled_sigma_is_each_rows_largest_training_error():
         sigma_table(train, mask, pooling="entry")
     with pytest.raises(CalibrationError, match="no index-set row"):
         sigma_table(np.full((2, 1, 1, 1), np.nan), np.ones((1, 1), bool), pooling="row")
+
+
+@pytest.mark.parametrize("pooling", ["row", "index", "observation"])
+def test_an_empty_row_takes_the_sigma_of_its_class(pooling):
+    # Rows a@still, a@grounded, b@still, b@grounded; no training answer filed b as grounded.
+    train = np.ones((4, 4, 3, 5))
+    train[:, 0] = 2.0  # a@still
+    train[:, 1] = 0.3  # a@grounded
+    train[:, 2] = 1.5  # b@still
+    train[:, 3] = np.nan  # b@grounded: empty
+    mask = np.ones((3, 5), dtype=bool)
+    index_set = IndexSet(
+        ("a@still", "a@grounded", "b@still", "b@grounded"), (1.0, 2.0, 3.0), (0.5, 1.0, 1.5, 2.0, 2.5)
+    )
+    groups = row_groups(index_set)
+    assert groups == ("still", "grounded", "still", "grounded")
+    sigma = sigma_table(train, mask, pooling=pooling, groups=groups)
+    np.testing.assert_allclose(sigma[3], 0.3)  # a's grounded row, not the largest (2.0)
+    np.testing.assert_allclose(sigma_table(train, mask, pooling=pooling)[3], 2.0)
+    # A group with no row of its own anywhere falls back to every row.
+    train[:, 1] = np.nan
+    np.testing.assert_allclose(sigma_table(train, mask, pooling=pooling, groups=groups)[3], 2.0)
+    assert row_groups(IndexSet(("a", "b"), (1.0,), (0.5,))) is None
 
 
 def test_observation_pooled_sigma_is_the_largest_over_each_rows_future_times():
