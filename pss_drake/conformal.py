@@ -17,9 +17,9 @@ are ignored.
 
 The paper's sigma depends on the index only. pss-drake's may also depend on what the answer
 says of the object, still, moving, not measured yet, doubtful or grounded
-(:func:`event_class`, :func:`answer_class`): the object ids of a class-split index set are keys ``object@class``
-(:func:`class_keys`, :func:`split_by_class`), and the occupancy looks sigma up under the
-class of the answer it draws.
+(:func:`event_class`, :func:`answer_class`): the object ids of a class-split index set are
+keys ``object@class`` (:func:`class_keys`, :func:`split_by_class`), and the occupancy looks
+sigma up under the class of the answer it draws.
 
 - ``sigma_j(s; t_k)``: the normaliser, the largest training error at that index (finite
   errors only), floored at :data:`SIGMA_FLOOR` (:func:`sigma_table`); past the horizon,
@@ -554,7 +554,10 @@ def sigma_table(
         empty_rows = ~np.isfinite(largest)
         stand_in = _stand_in_rows(empty_rows, groups)
         largest = np.array(
-            [largest[stand_in[i]].max() if empty_rows[i] else largest[i] for i in range(largest.size)]
+            [
+                largest[stand_in[i]].max() if empty_rows[i] else largest[i]
+                for i in range(largest.size)
+            ]
         )
         shape = (errors.shape[1],) + (1,) * (errors.ndim - 2)
         if pooling == "observation":

@@ -12,7 +12,6 @@ from hypothesis import strategies as st
 from pydrake.common.value import AbstractValue
 
 from pss_drake.conformal import (
-    row_groups,
     CALIBRATION_VERSION,
     CEILING_INDEX,
     EVENT_CLASSES,
@@ -36,6 +35,7 @@ from pss_drake.conformal import (
     position_errors,
     predicted_occupancy,
     q_hat,
+    row_groups,
     save_calibration,
     scores,
     sigma_lookup,
@@ -748,7 +748,9 @@ def test_an_empty_row_takes_the_sigma_of_its_class(pooling):
     train[:, 3] = np.nan  # b@grounded: empty
     mask = np.ones((3, 5), dtype=bool)
     index_set = IndexSet(
-        ("a@still", "a@grounded", "b@still", "b@grounded"), (1.0, 2.0, 3.0), (0.5, 1.0, 1.5, 2.0, 2.5)
+        ("a@still", "a@grounded", "b@still", "b@grounded"),
+        (1.0, 2.0, 3.0),
+        (0.5, 1.0, 1.5, 2.0, 2.5),
     )
     groups = row_groups(index_set)
     assert groups == ("still", "grounded", "still", "grounded")

@@ -312,7 +312,13 @@ def test_a_box_seen_falling_is_carried_on_only_until_it_lands():
 
     def falling(z, v):
         return ObjectTrack(
-            "slab", np.array([1.0]), np.array([[0.0, 0.0, z]]), np.full(3, 0.3), np.array(v), True, 1.0
+            "slab",
+            np.array([1.0]),
+            np.array([[0.0, 0.0, z]]),
+            np.full(3, 0.3),
+            np.array(v),
+            True,
+            1.0,
         )
 
     # Seen toppling, already at its lowest resting height (0.05 m): not carried at all.
@@ -325,13 +331,17 @@ def test_a_box_seen_falling_is_carried_on_only_until_it_lands():
     up = reference_centre(falling(0.4, [0.0, -1.8, -1.0]), 2.0, slab)
     np.testing.assert_allclose(up, [0.0, -1.8 * t_land, 0.4])
     # Without the rule (or moving slower than land_speed) the whole carry.
-    whole = reference_centre(falling(0.05, [0.0, -1.8, -2.3]), 2.0, slab, MotionConfig(land_speed=None))
+    whole = reference_centre(
+        falling(0.05, [0.0, -1.8, -2.3]), 2.0, slab, MotionConfig(land_speed=None)
+    )
     np.testing.assert_allclose(whole, [0.0, -0.9, 0.05])
     sliding = reference_centre(falling(0.05, [0.0, -1.8, -0.2]), 2.0, slab)
     np.testing.assert_allclose(sliding, [0.0, -0.9, 0.05])
     ball = SceneObject("ball", "ball", 0.15, shape="sphere", size=(0.15,))
     assert landing_time(0.15, -1.0, ball, MotionConfig()) == 0.0
-    assert landing_time(1.0, -1.0, SceneObject("x", "x", 0.2, shape="mesh"), MotionConfig()) == np.inf
+    assert (
+        landing_time(1.0, -1.0, SceneObject("x", "x", 0.2, shape="mesh"), MotionConfig()) == np.inf
+    )
 
 
 def test_an_object_not_seen_yet_is_where_the_inventory_placed_it():

@@ -341,7 +341,9 @@ def test_fallen_slab_lies_still(predictor):
 def test_a_standing_slab_is_secure_not_grounded(predictor):
     slab = SceneObject("slab", "slab", radius=0.6, shape="box", size=(0.24, 0.10, 1.1))
     times = np.arange(1.0, 2.0 + 1e-9, 0.05)
-    track = make_track("slab", times, np.tile([1.2, 0.6, 0.55], (times.size, 1)), [0.24, 0.1, 1.1], [0] * 3)
+    track = make_track(
+        "slab", times, np.tile([1.2, 0.6, 0.55], (times.size, 1)), [0.24, 0.1, 1.1], [0] * 3
+    )
     pred = predictor.predict(request(2.0, "dominoes", [track], [slab]))
     assert pred.valid, pred.reason
     assert pred.event("slab").attachment_state == "secure"  # it may still topple
