@@ -350,12 +350,12 @@ def test_a_standing_slab_is_secure_not_grounded(predictor):
 
 
 def _lost_falling_box(t_k=2.5):
-    """A block last seen at 1.0 s falling off a stack (0.4 m up, 1.5 m/s sideways), out of
-    view since."""
+    """A block last seen at 1.0 s tumbling off a stack (0.2 m up, 1.5 m/s sideways, slower
+    than ``land_speed`` down), out of view since."""
     block = SceneObject("block", "block", 0.3, shape="box", size=(0.43, 0.16, 0.24), mass=0.3)
     times = np.arange(0.8, 1.0 + 1e-9, 0.05)
-    v = np.array([0.0, -1.5, -2.0])
-    path = np.array([1.0, 0.5, 0.4]) + (times - 1.0)[:, None] * v
+    v = np.array([0.0, -1.5, -0.3])
+    path = np.array([1.0, 0.5, 0.2]) + (times - 1.0)[:, None] * v
     return request(t_k, "stack", [make_track("block", times, path, [0.4, 0.2, 0.3], v)], [block])
 
 
@@ -579,7 +579,8 @@ def test_a_ball_out_of_view_rolls_through_its_lag_in_the_world():
     req = request(t_k, "dominoes", tracks, (block, ball))
     start, lag = _lagged_start(
         req,
-        np.array([[0.0, 0.0, 0.15], [-0.5, 0.0, 0.15]]),
+        np.array([[0.0, 0.0, 0.15], [-0.5, 0.0, 0.15]]),  # where the forecast takes them
+        np.array([[0.0, 0.0, 0.15], [0.5, 0.0, 0.15]]),  # their latest samples
         np.array([[0.0] * 3, v]),
         RolloutConfig(),
     )

@@ -729,19 +729,25 @@ def _grounded(
 
 
 def _lagged_start(
-    request: PredictionRequest, seen: np.ndarray, velocities: np.ndarray, cfg: RolloutConfig
+    request: PredictionRequest,
+    seen: np.ndarray,
+    latest: np.ndarray,
+    velocities: np.ndarray,
+    cfg: RolloutConfig,
 ) -> tuple[np.ndarray, float]:
     """Where the rollout starts each object (n, 3), and how long before ``t_k`` that is, s.
 
-    ``seen`` is where the forecast takes each object to be at ``t_k``: its latest sample,
-    carried on at its planar velocity for up to ``motion.carry_on`` s
+    ``seen`` is where the forecast takes each object to be at ``t_k``: its latest sample
+    (``latest``), carried on at its planar velocity for up to ``motion.carry_on`` s
     (:func:`~pss_drake.motion.reference_centre`). Carried on in a straight line, a ball last
     seen 0.75 s before, rolling into a domino, was put on the far side of it, and the domino
     it had struck was answered "still". So the rollout starts ``lag`` s before ``t_k`` (the
-    longest carry of a moving object, at most ``carry_on``), with each moving object that much
-    farther back along its velocity (the one carried longest at its latest sample), and runs
-    through the lag before the answer's times: the carry-on goes through the world's physics.
-    Objects at rest start where they are."""
+    longest carry of a moving object, at most ``carry_on``), with each moving object back
+    along its velocity from its latest sample, so that it passes that sample when it was
+    taken, and runs through the lag before the answer's times: the carry-on goes through the
+    world's physics (also where the forecast's carry stops at a landing,
+    :attr:`~pss_drake.motion.MotionConfig.land_speed`). Objects at rest start where they
+    are."""
     moving = ~_at_rest(velocities, cfg)
     carried = np.array(
         [
@@ -752,7 +758,8 @@ def _lagged_start(
     lag = float(np.max(carried[moving], initial=0.0))
     lag = round(lag / cfg.timestep) * cfg.timestep
     start = np.array(seen, dtype=float)
-    start[moving, :2] -= velocities[moving, :2] * lag
+    back = (lag - carried[moving])[:, None]
+    start[moving, :2] = latest[moving, :2] - velocities[moving, :2] * back
     return start, lag
 
 
@@ -771,7 +778,8 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
     )
     lost = _lost(request, velocities, cfg)
     velocities[lost] = 0.0  # come to rest where the carry-on left it
-    start, lag = _lagged_start(request, seen, velocities, cfg)
+    latest = np.array([centre for _, centre in observed], dtype=float)
+    start, lag = _lagged_start(request, seen, latest, velocities, cfg)
     centres, quats, half, unmoved = _poses(inventory, start, velocities, cfg, dropped=lost)
     grounded = _grounded(inventory, centres, half, cfg)
     # Answers are displacements from where the forecast starts each object (the tracked
