@@ -317,17 +317,24 @@ def sample_age(track: ObjectTrack, t_k: float) -> float:
     return max(0.0, float(t_k - float(np.asarray(track.times)[i]))) if i >= 0 else 0.0
 
 
-def landing_time(height: float, v_z: float, obj: SceneObject, config: MotionConfig) -> float:
-    """How long a body of ``obj``'s shape with its centre at ``height`` [m], moving up at
-    ``v_z`` [m/s], falls before its centre reaches its lowest resting height above the floor
-    (half its smallest extent; a sphere's radius) [s]: 0 if it is there already; +inf for a
-    shape without known extents."""
+def resting_height(obj: SceneObject) -> float | None:
+    """The lowest height of ``obj``'s centre above the floor when it rests there [m]: half a
+    box's smallest extent (lying on its largest face), a sphere's radius; None for a shape
+    without known extents."""
     size = np.asarray(obj.size, dtype=float)
     if obj.shape == "sphere" and size.size >= 1:
-        rest = float(size[0])
-    elif obj.shape == "box" and size.size == 3:
-        rest = 0.5 * float(size.min())
-    else:
+        return float(size[0])
+    if obj.shape == "box" and size.size == 3:
+        return 0.5 * float(size.min())
+    return None
+
+
+def landing_time(height: float, v_z: float, obj: SceneObject, config: MotionConfig) -> float:
+    """How long a body of ``obj``'s shape with its centre at ``height`` [m], moving up at
+    ``v_z`` [m/s], falls before its centre reaches its :func:`resting_height` above the floor
+    [s]: 0 if it is there already; +inf for a shape without known extents."""
+    rest = resting_height(obj)
+    if rest is None:
         return float("inf")
     drop = height - config.floor_height - rest
     if drop <= 0.0:

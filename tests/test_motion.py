@@ -17,6 +17,7 @@ from pss_drake.motion import (
     landing_time,
     mechanism_future_times,
     reference_centre,
+    resting_height,
 )
 from pss_drake.occupancy import Occupancy, interpolate
 from pss_drake.scenarios.base import SceneObject
@@ -339,6 +340,7 @@ def test_a_box_seen_falling_is_carried_on_only_until_it_lands():
     np.testing.assert_allclose(sliding, [0.0, -0.9, 0.05])
     ball = SceneObject("ball", "ball", 0.15, shape="sphere", size=(0.15,))
     assert landing_time(0.15, -1.0, ball, MotionConfig()) == 0.0
+    assert resting_height(slab) == pytest.approx(0.05) and resting_height(ball) == 0.15
     assert (
         landing_time(1.0, -1.0, SceneObject("x", "x", 0.2, shape="mesh"), MotionConfig()) == np.inf
     )

@@ -15,6 +15,7 @@ from pss_drake.predictors.world_model import (
     RolloutConfig,
     WorldModelConfig,
     WorldModelPredictor,
+    _ages,
     _lagged_start,
     _poses,
     load_prior,
@@ -578,7 +579,7 @@ def test_a_ball_out_of_view_rolls_through_its_lag_in_the_world():
     ]
     req = request(t_k, "dominoes", tracks, (block, ball))
     start, lag = _lagged_start(
-        req,
+        _ages(req),
         np.array([[0.0, 0.0, 0.15], [-0.5, 0.0, 0.15]]),  # where the forecast takes them
         np.array([[0.0, 0.0, 0.15], [0.5, 0.0, 0.15]]),  # their latest samples
         np.array([[0.0] * 3, v]),

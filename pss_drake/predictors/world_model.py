@@ -92,7 +92,7 @@ from pss_drake.events import (
     ObjectTrack,
     parse_prediction,
 )
-from pss_drake.motion import MotionConfig, reference_centre, sample_age
+from pss_drake.motion import MotionConfig, reference_centre, resting_height, sample_age
 from pss_drake.predictors.base import PredictionRequest
 from pss_drake.scenarios.base import SceneObject
 
@@ -707,13 +707,20 @@ def _link_sleeping_groups(
         data.tree_asleep[members] = np.roll(members, -1)
 
 
-def _lost(request: PredictionRequest, velocities: np.ndarray, cfg: RolloutConfig) -> np.ndarray:
-    """Which objects (n,) bool are boxes last seen moving more than ``motion.carry_on`` s
-    before ``t_k`` (:attr:`RolloutConfig.lost`)."""
-    ages = np.array(
+def _ages(request: PredictionRequest) -> np.ndarray:
+    """How much older than ``t_k`` each object's latest sample is (n,) s
+    (:func:`~pss_drake.motion.sample_age`)."""
+    return np.array(
         [sample_age(request.tracks.get(o.object_id), request.t_k) for o in request.inventory]
     )
-    boxes = np.array([o.shape == "box" for o in request.inventory])
+
+
+def _lost(
+    inventory: Sequence[SceneObject], ages: np.ndarray, velocities: np.ndarray, cfg: RolloutConfig
+) -> np.ndarray:
+    """Which objects (n,) bool are boxes last seen (``ages``, :func:`_ages`) moving more
+    than ``motion.carry_on`` s before ``t_k`` (:attr:`RolloutConfig.lost`)."""
+    boxes = np.array([o.shape == "box" for o in inventory])
     stale = ages > cfg.motion.carry_on + SAME_TIME
     return stale & boxes & ~_at_rest(velocities, cfg) & cfg.lost
 
@@ -722,14 +729,15 @@ def _grounded(
     inventory: Sequence[SceneObject], centres: np.ndarray, half: np.ndarray, cfg: RolloutConfig
 ) -> np.ndarray:
     """Which rebuilt objects (n,) bool rest on the floor within
-    :attr:`RolloutConfig.grounded_height` of their lowest resting height."""
-    lowest = np.array([np.min(_half_extents(o)) for o in inventory])
+    :attr:`RolloutConfig.grounded_height` of their lowest resting height
+    (:func:`~pss_drake.motion.resting_height`)."""
+    lowest = np.array([resting_height(o) for o in inventory], dtype=float)
     on_floor = centres[:, 2] - half[:, 2] <= cfg.snap_tolerance
     return on_floor & (centres[:, 2] - lowest <= cfg.grounded_height)
 
 
 def _lagged_start(
-    request: PredictionRequest,
+    ages: np.ndarray,
     seen: np.ndarray,
     latest: np.ndarray,
     velocities: np.ndarray,
@@ -738,7 +746,8 @@ def _lagged_start(
     """Where the rollout starts each object (n, 3), and how long before ``t_k`` that is, s.
 
     ``seen`` is where the forecast takes each object to be at ``t_k``: its latest sample
-    (``latest``), carried on at its planar velocity for up to ``motion.carry_on`` s
+    (``latest``, ``ages`` s before it, :func:`_ages`), carried on at its planar velocity
+    for up to ``motion.carry_on`` s
     (:func:`~pss_drake.motion.reference_centre`). Carried on in a straight line, a ball last
     seen 0.75 s before, rolling into a domino, was put on the far side of it, and the domino
     it had struck was answered "still". So the rollout starts ``lag`` s before ``t_k`` (the
@@ -749,12 +758,7 @@ def _lagged_start(
     :attr:`~pss_drake.motion.MotionConfig.land_speed`). Objects at rest start where they
     are."""
     moving = ~_at_rest(velocities, cfg)
-    carried = np.array(
-        [
-            min(sample_age(request.tracks.get(obj.object_id), request.t_k), cfg.motion.carry_on)
-            for obj in request.inventory
-        ]
-    )
+    carried = np.minimum(ages, cfg.motion.carry_on)
     lag = float(np.max(carried[moving], initial=0.0))
     lag = round(lag / cfg.timestep) * cfg.timestep
     start = np.array(seen, dtype=float)
@@ -776,10 +780,11 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
             for obj in inventory
         ]
     )
-    lost = _lost(request, velocities, cfg)
+    ages = _ages(request)
+    lost = _lost(inventory, ages, velocities, cfg)
     velocities[lost] = 0.0  # come to rest where the carry-on left it
     latest = np.array([centre for _, centre in observed], dtype=float)
-    start, lag = _lagged_start(request, seen, latest, velocities, cfg)
+    start, lag = _lagged_start(ages, seen, latest, velocities, cfg)
     centres, quats, half, unmoved = _poses(inventory, start, velocities, cfg, dropped=lost)
     grounded = _grounded(inventory, centres, half, cfg)
     # Answers are displacements from where the forecast starts each object (the tracked
