@@ -646,6 +646,16 @@ def _build_model(
     return spec.compile()
 
 
+def _contacts(model: mujoco.MjModel, data: mujoco.MjData, bodies: np.ndarray):
+    """Each active contact as ``(a, b, contact)``: the objects (indices into ``bodies``, None
+    for the floor) its two geoms belong to."""
+    index = {int(b): i for i, b in enumerate(bodies)}
+    for contact in data.contact[: data.ncon]:
+        a = index.get(int(model.geom_bodyid[contact.geom1]))
+        b = index.get(int(model.geom_bodyid[contact.geom2]))
+        yield a, b, contact
+
+
 def _separate(
     model: mujoco.MjModel,
     data: mujoco.MjData,
@@ -664,22 +674,17 @@ def _separate(
     :attr:`RolloutConfig.separate_passes`). The start pose is written into ``model.qpos0``,
     which ``mj_resetData`` starts every rollout from.
     """
-    index = {int(b): i for i, b in enumerate(bodies)}
     adr = np.array([model.jnt_qposadr[model.body_jntadr[b]] for b in bodies])
     for _ in range(cfg.separate_passes):
         mujoco.mj_resetData(model, data)
         mujoco.mj_forward(model, data)
         # The deepest contact of each overlapping pair (a box face gives up to four).
         deepest: dict[tuple[int | None, int | None], tuple[float, np.ndarray]] = {}
-        for contact in data.contact[: data.ncon]:
+        for a, b, contact in _contacts(model, data, bodies):
             depth = -float(contact.dist) - cfg.overlap_tolerance
-            pair = (
-                index.get(int(model.geom_bodyid[contact.geom1])),
-                index.get(int(model.geom_bodyid[contact.geom2])),
-            )
-            if depth > deepest.get(pair, (0.0, None))[0]:
+            if depth > deepest.get((a, b), (0.0, None))[0]:
                 normal = np.array(contact.frame[:3], dtype=float)  # from geom1 towards geom2
-                deepest[pair] = (depth, normal)
+                deepest[(a, b)] = (depth, normal)
         push = np.zeros((len(bodies), 3))
         for (a, b), (depth, normal) in deepest.items():
             if a is None or b is None:  # against the floor: up
@@ -703,13 +708,11 @@ def _separate(
 
 
 def _mark_touching(
-    model: mujoco.MjModel, data: mujoco.MjData, index: dict[int, int], touched: np.ndarray
+    model: mujoco.MjModel, data: mujoco.MjData, bodies: np.ndarray, touched: np.ndarray
 ) -> None:
-    """Set ``touched`` (n,) for the objects (body id -> object, ``index``) in contact with
-    another object now (the floor does not count)."""
-    for contact in data.contact[: data.ncon]:
-        a = index.get(int(model.geom_bodyid[contact.geom1]))
-        b = index.get(int(model.geom_bodyid[contact.geom2]))
+    """Set ``touched`` (n,) for the objects in contact with another object now (the floor
+    does not count)."""
+    for a, b, _ in _contacts(model, data, bodies):
         if a is not None and b is not None:
             touched[a] = touched[b] = True
 
@@ -736,10 +739,7 @@ def _touching_groups(
         ra, rb = root(a), root(b)
         group[max(ra, rb)] = min(ra, rb)
 
-    index = {int(b): i for i, b in enumerate(bodies)}
-    for contact in data.contact[: data.ncon]:
-        a = index.get(int(model.geom_bodyid[contact.geom1]))
-        b = index.get(int(model.geom_bodyid[contact.geom2]))
+    for a, b, _ in _contacts(model, data, bodies):
         if a is not None and b is not None:
             join(a, b)
     for a in range(len(bodies)):
@@ -893,7 +893,6 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
     trees = model.body_treeid[bodies]
     woken = ~at_rest  # an object awake at some point of some rollout
     touched = np.zeros(n, dtype=bool)  # in contact with another object in some rollout
-    index = {int(b): i for i, b in enumerate(bodies)}
     for _ in range(cfg.n_hypotheses):
         factor = np.exp(rng.normal(0.0, cfg.mass_log_sigma, size=n))
         model.body_mass[:] = mass0
@@ -920,7 +919,7 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
             for chunk in np.diff(np.append(np.arange(0, nstep, mujoco.mjMINAWAKE), nstep)):
                 mujoco.mj_step(model, data, nstep=int(chunk))
                 woken |= data.tree_awake[trees].astype(bool)
-                _mark_touching(model, data, index, touched)
+                _mark_touching(model, data, bodies, touched)
             total[k] += data.xpos[bodies] - origin
     # A group is disturbed as a whole (it also wakes as one: _link_sleeping_groups).
     woken = np.isin(groups, groups[woken])
