@@ -646,14 +646,13 @@ def _build_model(
     return spec.compile()
 
 
-def _contacts(model: mujoco.MjModel, data: mujoco.MjData, bodies: np.ndarray):
-    """Each active contact as ``(a, b, contact)``: the objects (indices into ``bodies``, None
-    for the floor) its two geoms belong to."""
-    index = {int(b): i for i, b in enumerate(bodies)}
-    for contact in data.contact[: data.ncon]:
-        a = index.get(int(model.geom_bodyid[contact.geom1]))
-        b = index.get(int(model.geom_bodyid[contact.geom2]))
-        yield a, b, contact
+def _contact_objects(model: mujoco.MjModel, data: mujoco.MjData, bodies: np.ndarray) -> np.ndarray:
+    """The objects (indices into ``bodies``; -1 for the floor) of the two geoms of each
+    active contact, (ncon, 2) int (array views of ``data.contact``: a Python loop over the
+    contacts, called every few steps of every rollout, tripled the predictor's latency)."""
+    lookup = np.full(model.nbody, -1)
+    lookup[bodies] = np.arange(len(bodies))
+    return lookup[model.geom_bodyid[np.asarray(data.contact.geom, dtype=int).reshape(-1, 2)]]
 
 
 def _separate(
@@ -679,17 +678,19 @@ def _separate(
         mujoco.mj_resetData(model, data)
         mujoco.mj_forward(model, data)
         # The deepest contact of each overlapping pair (a box face gives up to four).
-        deepest: dict[tuple[int | None, int | None], tuple[float, np.ndarray]] = {}
-        for a, b, contact in _contacts(model, data, bodies):
-            depth = -float(contact.dist) - cfg.overlap_tolerance
-            if depth > deepest.get((a, b), (0.0, None))[0]:
-                normal = np.array(contact.frame[:3], dtype=float)  # from geom1 towards geom2
-                deepest[(a, b)] = (depth, normal)
+        pairs = _contact_objects(model, data, bodies)
+        depths = -np.asarray(data.contact.dist, dtype=float) - cfg.overlap_tolerance
+        normals = np.asarray(data.contact.frame, dtype=float).reshape(-1, 9)[:, :3]
+        deepest: dict[tuple[int, int], tuple[float, np.ndarray]] = {}
+        for k in np.flatnonzero(depths > 0.0):
+            pair = (int(pairs[k, 0]), int(pairs[k, 1]))
+            if depths[k] > deepest.get(pair, (0.0, None))[0]:
+                deepest[pair] = (float(depths[k]), normals[k])  # from geom1 towards geom2
         push = np.zeros((len(bodies), 3))
         for (a, b), (depth, normal) in deepest.items():
-            if a is None or b is None:  # against the floor: up
-                i = b if a is None else a
-                if i is not None and movable[i]:
+            if a < 0 or b < 0:  # against the floor: up
+                i = max(a, b)
+                if i >= 0 and movable[i]:
                     push[i, 2] = max(push[i, 2], depth)
                 continue
             share = np.array([movable[a], movable[b]], dtype=float)
@@ -712,9 +713,8 @@ def _mark_touching(
 ) -> None:
     """Set ``touched`` (n,) for the objects in contact with another object now (the floor
     does not count)."""
-    for a, b, _ in _contacts(model, data, bodies):
-        if a is not None and b is not None:
-            touched[a] = touched[b] = True
+    pairs = _contact_objects(model, data, bodies)
+    touched[pairs[np.all(pairs >= 0, axis=1)].ravel()] = True
 
 
 def _touching_groups(
@@ -739,9 +739,9 @@ def _touching_groups(
         ra, rb = root(a), root(b)
         group[max(ra, rb)] = min(ra, rb)
 
-    for a, b, _ in _contacts(model, data, bodies):
-        if a is not None and b is not None:
-            join(a, b)
+    for a, b in _contact_objects(model, data, bodies):
+        if a >= 0 and b >= 0:
+            join(int(a), int(b))
     for a in range(len(bodies)):
         for b in range(a + 1, len(bodies)):
             overlaps = np.all(np.abs(centres[a, :2] - centres[b, :2]) < half[a, :2] + half[b, :2])
