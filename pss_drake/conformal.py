@@ -16,7 +16,7 @@ horizon, or, in a class-split set, an answer of the other class); entries past t
 are ignored.
 
 The paper's sigma depends on the index only. pss-drake's may also depend on what the answer
-says of the object, still, moving, not measured yet, doubtful, grounded or lost from view
+says of the object, still, moving, not measured yet, doubtful or grounded
 (:func:`event_class`, :func:`answer_class`): the object ids of a class-split index set are
 keys ``object@class`` (:func:`class_keys`, :func:`split_by_class`), and the occupancy looks
 sigma up under the class of the answer it draws.
@@ -70,7 +70,6 @@ from pss_drake.motion import (
     forecast,
     latest_sample,
     native_future_times,
-    sample_age,
 )
 from pss_drake.occupancy import Occupancy, whole_plane
 from pss_drake.scenarios.base import SceneObject
@@ -93,26 +92,21 @@ The nodes next to a disk node carry real disks (:func:`~pss_drake.motion.disk_no
 interpolated disk only moves towards the parked centre while the object is high."""
 CALIBRATION_SCHEMA = "pss-drake-calibration"
 """The ``schema`` field of a calibration file."""
-CALIBRATION_VERSION = 5
+CALIBRATION_VERSION = 4
 """The version of the calibration file layout this code reads and writes (3: the event
 class ``doubtful``, and the ``quantile``: joint or per part; 4: the event class
-``grounded``; 5: the event class ``lost``)."""
+``grounded``)."""
 _INF = "inf"
 """+∞ in a calibration file (JSON has no infinity)."""
 SHIPPED_CALIBRATION = "calibration.json"
 """The calibration the ``pss`` method uses, package data of :mod:`pss_drake.models`, made by
 ``pss-drake calibrate --out models/calibration.json``."""
-EVENT_CLASSES = ("still", "moving", "unseen", "doubtful", "grounded", "lost")
+EVENT_CLASSES = ("still", "moving", "unseen", "doubtful", "grounded")
 """What an answer says of an object, and whether what it was made from accounts for it
 (:func:`event_class`, :func:`answer_class`); a class-split index set keeps one sigma row per
 object and class (:func:`class_key`)."""
 STILL_DISTANCE = 0.05
 """A displacement forecast that keeps the object within this of where it is says "still" [m]."""
-LOST_AGE = 0.5
-"""A displacement forecast of an object last seen moving more than this before ``t_k`` is
-``"lost"`` [s] (the world model's carry-on, :attr:`~pss_drake.motion.MotionConfig.carry_on`)."""
-LOST_SPEED = 0.1
-"""... moving: tracked at least this fast [m/s] (the world model's rest speed)."""
 CONFIDENT_STATES = ("secure", "grounded")
 """Attachment states of a "still" answer that is sure of it (others make it doubtful)."""
 CLASS_SEPARATOR = "@"
@@ -367,17 +361,7 @@ def answer_class(prediction: EventPrediction, tracks: Tracks, object_id: str) ->
     the answer cannot account for what that one may do (the stack's ball rolling in
     unresolved; the chain's ball seen in one frame, then out of view while it strikes the
     first slab); a sure still displacement forecast of an object ``grounded`` (debris lying
-    on the floor, with nothing left to fall) is ``"grounded"``; ``"still"`` otherwise. A
-    displacement forecast of an object last seen moving (at :data:`LOST_SPEED` or more) more
-    than :data:`LOST_AGE` before ``t_k`` is ``"lost"``, whatever it says: where the object
-    went since is only assumed (the world model takes a box to have come to rest where it
-    landed, and a ball to roll on).
-
-    The lost row keeps a domino that toppled across the route and was lost from view as it
-    landed, answered lying where it landed, apart from the standing dominoes of its row that
-    a strike toppled out of view while the answers kept them standing: in one row, the
-    fallen slab lying across the corridor took the standing ones' 1 m radius, and the robot
-    that had stepped aside for it stood inside its disk to the horizon.
+    on the floor, with nothing left to fall) is ``"grounded"``; ``"still"`` otherwise.
 
     The grounded row keeps fallen slabs and blocks, which only tracking error can move,
     apart from standing ones, which a strike the rollouts missed topples by a metre: in one
@@ -391,10 +375,7 @@ def answer_class(prediction: EventPrediction, tracks: Tracks, object_id: str) ->
     ``KeyError`` for an object the prediction or the tracks lack."""
     t_k = float(prediction.t_k)
     event = prediction.event(object_id)
-    track = tracks.get(object_id)
-    label = event_class(event, latest_sample(track, t_k) >= 0)
-    if label != "unseen" and event.mechanism == DISPLACEMENT and _lost(track, t_k):
-        return "lost"
+    label = event_class(event, latest_sample(tracks.get(object_id), t_k) >= 0)
     if label != "still":
         return label
     if event.attachment_state not in CONFIDENT_STATES or any(
@@ -406,14 +387,6 @@ def answer_class(prediction: EventPrediction, tracks: Tracks, object_id: str) ->
     if event.mechanism == DISPLACEMENT and event.attachment_state == "grounded":
         return "grounded"
     return "still"
-
-
-def _lost(track, t_k: float) -> bool:
-    """Whether ``track``'s latest sample by ``t_k`` is older than :data:`LOST_AGE` and was
-    moving (:data:`LOST_SPEED`)."""
-    velocity = np.asarray(track.velocity, dtype=float)
-    moving = bool(np.all(np.isfinite(velocity))) and float(np.linalg.norm(velocity)) >= LOST_SPEED
-    return moving and sample_age(track, t_k) > LOST_AGE + 1e-9
 
 
 def class_key(object_id: str, event_class: str) -> str:

@@ -18,7 +18,6 @@ from pss_drake.predictors.world_model import (
     _ages,
     _lagged_start,
     _poses,
-    _separate,
     load_prior,
 )
 from pss_drake.scenarios import ceiling, registry
@@ -283,25 +282,6 @@ def test_ball_pushes_block_away(predictor):
     assert abs(block[-1, 2]) < abs(block[-1, 1])
     assert abs(block[0, 1]) < 0.05  # the ball arrives after ~0.6 s
     assert ball[0, 1] < -0.3
-    # Both were in the collision: uncertain, not moving on their own.
-    assert pred.event("ball").attachment_state == "uncertain"
-    assert pred.event("block").attachment_state == "uncertain"
-
-
-def test_a_ball_rolling_clear_moves_on_its_own(predictor):
-    # The same ball rolling along +y, away from the block: it touches nothing.
-    req = _ball_into_block()
-    ball = req.tracks.get("ball")
-    v = np.array([0.0, 1.5, 0.0])
-    path = np.array([1.2, 0.05, 0.15]) + (ball.times - req.t_k)[:, None] * v
-    rolling = make_track("ball", ball.times, path, [0.3] * 3, v)
-    req = dataclasses.replace(req, tracks=Tracks(req.t_k, (req.tracks.get("block"), rolling)))
-    pred = predictor.predict(req)
-    assert pred.valid, pred.reason
-    event = pred.event("ball")
-    assert event.attachment_state == "detached"
-    assert event.displacements[-1, 2] == pytest.approx(1.5 * 2.5, rel=0.15)
-    assert pred.event("block").attachment_state == "grounded"  # a cube on the floor, untouched
 
 
 def test_same_request_same_answer(predictor):
@@ -393,10 +373,9 @@ def test_a_box_last_seen_falling_long_ago_has_come_to_rest():
         config=WorldModelConfig(rollout=RolloutConfig(lost=False))
     ).predict(_lost_falling_box())
     assert np.linalg.norm(replayed.event("block").displacements[-1, 1:3]) > 0.05
-    # Seen 0.3 s ago it is not lost: the rollout carries it on through its fall (alone, it
-    # touches nothing: it moves on its own).
+    # Seen 0.3 s ago it is not lost: the rollout carries it on through its fall.
     recent = WorldModelPredictor().predict(_lost_falling_box(t_k=1.3))
-    assert recent.event("block").attachment_state == "detached"
+    assert recent.event("block").attachment_state == "uncertain"
     assert np.linalg.norm(recent.event("block").displacements[-1, 1:3]) > 0.05
 
 
@@ -482,7 +461,7 @@ def test_a_stack_seen_at_rest_stays_put_until_something_touches_it(predictor):
     passing = predictor.predict(_overhanging_stack(ball_velocity=(1.0, 0.0, 0.0)))
     assert np.abs(passing.event("upper").displacements[:, 1:]).max() < 1e-6
     assert passing.event("upper").attachment_state == "secure"
-    assert passing.event("ball").attachment_state == "detached"  # it moves, touching nothing
+    assert passing.event("ball").attachment_state == "uncertain"  # it moves
     # Left awake (nothing counts as at rest), the same start topples the upper box.
     awake = WorldModelPredictor(config=WorldModelConfig(rollout=RolloutConfig(rest_speed=0.0)))
     toppled = awake.predict(_overhanging_stack()).event("upper").displacements
@@ -614,73 +593,3 @@ def test_a_ball_out_of_view_rolls_through_its_lag_in_the_world():
     struck = answer.event("block")
     assert struck.attachment_state == "uncertain"
     assert struck.displacements[-1, 1] < -0.2
-
-
-def _ball_started_inside_a_block(t_k=2.0):
-    # A ball tracked 0.1 m inside a block at rest (a biased centroid, or a lagged start),
-    # rolling away from it at 0.3 m/s.
-    block = SceneObject("block", "block", 0.26, shape="box", size=(0.3, 0.3, 0.3), mass=0.5)
-    ball = SceneObject("ball", "ball", radius=0.15, shape="sphere", size=(0.15,), mass=0.7)
-    times = np.arange(t_k - 0.5, t_k + 1e-9, 0.05)
-    v = np.array([0.3, 0.0, 0.0])
-    path = np.array([0.2, 0.0, 0.15]) + (times - t_k)[:, None] * v
-    tracks = [
-        make_track("block", times, np.tile([0.0, 0.0, 0.15], (times.size, 1)), [0.3] * 3, [0] * 3),
-        make_track("ball", times, path, [0.3] * 3, v),
-    ]
-    return request(t_k, "stack", tracks, (block, ball))
-
-
-def test_an_object_started_inside_another_is_pushed_out_not_thrown():
-    req = _ball_started_inside_a_block()
-    answer = WorldModelPredictor().predict(req)
-    assert answer.valid, answer.reason
-    ball = answer.event("ball").displacements
-    # Pushed out by the 0.1 m overlap, then rolling on at its 0.3 m/s: ~0.85 m in 2.5 s.
-    assert ball[-1, 1] == pytest.approx(0.1 + 0.3 * 2.5, abs=0.1)
-    # Left overlapping, MuJoCo's contact throws it out at more than twice its speed.
-    unseparated = RolloutConfig(overlap_tolerance=float("inf"))
-    thrown = WorldModelPredictor(config=WorldModelConfig(rollout=unseparated)).predict(req)
-    assert thrown.event("ball").displacements[-1, 1] > 1.5
-
-
-def test_separation_moves_the_moving_object_and_leaves_the_placed_one():
-    import mujoco
-
-    from pss_drake.predictors.world_model import _build_model
-
-    block = SceneObject("block", "block", 0.26, shape="box", size=(0.3, 0.3, 0.3), mass=0.5)
-    other = SceneObject("other", "other", 0.26, shape="box", size=(0.3, 0.3, 0.3), mass=0.5)
-    ball = SceneObject("ball", "ball", radius=0.15, shape="sphere", size=(0.15,), mass=0.7)
-    inventory = (block, other, ball)
-    centres = np.array([[0.0, 0.0, 0.15], [0.0, 0.22, 0.15], [0.2, -0.05, 0.15]])
-    quats = np.tile([1.0, 0.0, 0.0, 0.0], (3, 1))
-    cfg = RolloutConfig()
-    push = 0.1 - cfg.overlap_tolerance  # the ball's overlap with the block, less the tolerance
-
-    def separate(movable):
-        model = _build_model(inventory, centres, quats, cfg)
-        data = mujoco.MjData(model)
-        bodies = np.array([model.body(o.object_id).id for o in inventory])
-        moving = np.array([False, False, True])
-        out = _separate(model, data, bodies, np.asarray(movable), moving, cfg)
-        mujoco.mj_resetData(model, data)
-        mujoco.mj_forward(model, data)
-        np.testing.assert_allclose(data.xpos[bodies], out)  # every rollout starts there
-        deepest = min((c.dist for c in data.contact[: data.ncon]), default=0.0)
-        assert deepest >= -cfg.overlap_tolerance - 1e-3
-        return out
-
-    # The ball (moving) takes the whole push out of the block; the two boxes at rest, 0.08 m
-    # into each other, share theirs.
-    out = separate([True, True, True])
-    moved = out[2] - centres[2]
-    assert np.linalg.norm(moved) == pytest.approx(push, abs=0.01)
-    assert moved[0] > 0.9 * np.linalg.norm(moved)  # out of the block's face, along +x
-    share = 0.5 * (0.08 - cfg.overlap_tolerance)
-    np.testing.assert_allclose(out[0], centres[0] - [0.0, share, 0.0], atol=2e-3)
-    np.testing.assert_allclose(out[1], centres[1] + [0.0, share, 0.0], atol=2e-3)
-    # One that may not move (rebuilt at its placed pose) stays; the other takes it all.
-    out = separate([False, True, True])
-    np.testing.assert_allclose(out[0], centres[0])
-    np.testing.assert_allclose(out[1], centres[1] + [0.0, 2 * share, 0.0], atol=2e-3)

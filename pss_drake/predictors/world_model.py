@@ -48,10 +48,7 @@ group keeps its pose until something awake touches it, then wakes as a whole (on
 sleep cycle): the rebuilt stack only approximates the real one, and left awake it swayed by
 itself, which made every standing stack "moving"; an object no rollout woke is answered
 ``secure`` (``grounded`` if it lies on the floor with nothing left to fall, like a fallen
-slab: :attr:`RolloutConfig.grounded_height`), one moving at the start that no rollout
-brought into contact with another object ``detached`` (it moves on its own, over the floor
-or through the air), any other ``uncertain``. Objects that start interpenetrating are first
-pushed apart (:func:`_separate`). A box last seen
+slab: :attr:`RolloutConfig.grounded_height`), any other ``uncertain``. A box last seen
 moving more than ``motion.carry_on`` s before ``t_k`` is *lost*: its velocity is long past,
 so it is taken to have come to rest where the carry-on left it (which stops where a falling
 box lands: :attr:`~pss_drake.motion.MotionConfig.land_speed`), dropped onto the support
@@ -304,14 +301,6 @@ class RolloutConfig:
     view biases an upper box's centroid upward, so it may start a few cm above the box that
     holds it (more than ``snap_tolerance``); left in a group of its own, it stayed asleep in
     mid-air when the box below was struck away, and was answered ``secure``."""
-    overlap_tolerance: float = 0.01
-    """Rebuilt objects that start interpenetrating deeper than this are pushed apart before
-    the rollouts (:func:`_separate`), m. A moving object's lagged start, or a partial view's
-    biased centroid, can put it inside its neighbour: the stack's target, started 0.14 m
-    back along its fall into the block it had left, was thrown out at 1.6 m/s by MuJoCo's
-    contact and answered 3.3 m from where it came to rest 0.3 m away."""
-    separate_passes: int = 8
-    """At most this many push-apart passes (each resolves every overlap it finds)."""
     seed: int = 0x5EED
     """Mixed with ``t_k`` to seed the hypotheses."""
     motion: MotionConfig = field(default_factory=MotionConfig)
@@ -646,77 +635,6 @@ def _build_model(
     return spec.compile()
 
 
-def _contact_objects(model: mujoco.MjModel, data: mujoco.MjData, bodies: np.ndarray) -> np.ndarray:
-    """The objects (indices into ``bodies``; -1 for the floor) of the two geoms of each
-    active contact, (ncon, 2) int (array views of ``data.contact``: a Python loop over the
-    contacts, called every few steps of every rollout, tripled the predictor's latency)."""
-    lookup = np.full(model.nbody, -1)
-    lookup[bodies] = np.arange(len(bodies))
-    return lookup[model.geom_bodyid[np.asarray(data.contact.geom, dtype=int).reshape(-1, 2)]]
-
-
-def _separate(
-    model: mujoco.MjModel,
-    data: mujoco.MjData,
-    bodies: np.ndarray,
-    movable: np.ndarray,
-    moving: np.ndarray,
-    cfg: RolloutConfig,
-) -> np.ndarray:
-    """Push apart rebuilt objects that start overlapping deeper than
-    :attr:`RolloutConfig.overlap_tolerance`, and return the start centres (n, 3).
-
-    Only ``movable`` objects move (one rebuilt at its placed pose stays put); of two in one
-    overlap, a ``moving`` one (whose lagged start put it there) takes the whole push, else
-    both take half. The push is along the contact normal, by the depth less the tolerance;
-    into the floor, straight up. Passes repeat until none is left (at most
-    :attr:`RolloutConfig.separate_passes`). The start pose is written into ``model.qpos0``,
-    which ``mj_resetData`` starts every rollout from.
-    """
-    adr = np.array([model.jnt_qposadr[model.body_jntadr[b]] for b in bodies])
-    for _ in range(cfg.separate_passes):
-        mujoco.mj_resetData(model, data)
-        mujoco.mj_forward(model, data)
-        # The deepest contact of each overlapping pair (a box face gives up to four).
-        pairs = _contact_objects(model, data, bodies)
-        depths = -np.asarray(data.contact.dist, dtype=float) - cfg.overlap_tolerance
-        normals = np.asarray(data.contact.frame, dtype=float).reshape(-1, 9)[:, :3]
-        deepest: dict[tuple[int, int], tuple[float, np.ndarray]] = {}
-        for k in np.flatnonzero(depths > 0.0):
-            pair = (int(pairs[k, 0]), int(pairs[k, 1]))
-            if depths[k] > deepest.get(pair, (0.0, None))[0]:
-                deepest[pair] = (float(depths[k]), normals[k])  # from geom1 towards geom2
-        push = np.zeros((len(bodies), 3))
-        for (a, b), (depth, normal) in deepest.items():
-            if a < 0 or b < 0:  # against the floor: up
-                i = max(a, b)
-                if i >= 0 and movable[i]:
-                    push[i, 2] = max(push[i, 2], depth)
-                continue
-            share = np.array([movable[a], movable[b]], dtype=float)
-            if movable[a] and movable[b] and moving[a] != moving[b]:
-                share = np.array([moving[a], moving[b]], dtype=float)
-            if share.sum() == 0.0:
-                continue
-            share /= share.sum()
-            push[a] -= share[0] * depth * normal
-            push[b] += share[1] * depth * normal
-        if not np.any(push):
-            break
-        for i, q in enumerate(adr):
-            model.qpos0[q : q + 3] += push[i]
-    return np.array([model.qpos0[q : q + 3] for q in adr])
-
-
-def _mark_touching(
-    model: mujoco.MjModel, data: mujoco.MjData, bodies: np.ndarray, touched: np.ndarray
-) -> None:
-    """Set ``touched`` (n,) for the objects in contact with another object now (the floor
-    does not count)."""
-    pairs = _contact_objects(model, data, bodies)
-    touched[pairs[np.all(pairs >= 0, axis=1)].ravel()] = True
-
-
 def _touching_groups(
     model: mujoco.MjModel,
     data: mujoco.MjData,
@@ -739,9 +657,12 @@ def _touching_groups(
         ra, rb = root(a), root(b)
         group[max(ra, rb)] = min(ra, rb)
 
-    for a, b in _contact_objects(model, data, bodies):
-        if a >= 0 and b >= 0:
-            join(int(a), int(b))
+    index = {int(b): i for i, b in enumerate(bodies)}
+    for contact in data.contact[: data.ncon]:
+        a = index.get(int(model.geom_bodyid[contact.geom1]))
+        b = index.get(int(model.geom_bodyid[contact.geom2]))
+        if a is not None and b is not None:
+            join(a, b)
     for a in range(len(bodies)):
         for b in range(a + 1, len(bodies)):
             overlaps = np.all(np.abs(centres[a, :2] - centres[b, :2]) < half[a, :2] + half[b, :2])
@@ -865,6 +786,7 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
     latest = np.array([centre for _, centre in observed], dtype=float)
     start, lag = _lagged_start(ages, seen, latest, velocities, cfg)
     centres, quats, half, unmoved = _poses(inventory, start, velocities, cfg, dropped=lost)
+    grounded = _grounded(inventory, centres, half, cfg)
     # Answers are displacements from where the forecast starts each object (the tracked
     # centre), but from the placed centre for one rebuilt there (its centroid's bias is no
     # motion).
@@ -872,14 +794,9 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
     model = _build_model(inventory, centres, quats, cfg)
     data = mujoco.MjData(model)
     bodies = np.array([model.body(obj.object_id).id for obj in inventory])
-    moving = ~_at_rest(velocities, cfg)
-    separated = _separate(model, data, bodies, ~unmoved, moving, cfg)
-    # An object at rest pushed out of its neighbour has not moved: the overlap was the
-    # rebuild's (biased centroids), so its answer is from where it was pushed to.
-    origin[~moving] += separated[~moving] - centres[~moving]
-    centres = separated
-    grounded = _grounded(inventory, centres, half, cfg)
-    at_rest, groups = _sleep_at_rest(model, data, bodies, ~moving, centres, half, cfg)
+    at_rest, groups = _sleep_at_rest(
+        model, data, bodies, _at_rest(velocities, cfg), centres, half, cfg
+    )
     mass0 = model.body_mass.copy()
     inertia0 = model.body_inertia.copy()
     n = len(inventory)
@@ -892,7 +809,6 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
     total = np.zeros((len(knots), n, 3))
     trees = model.body_treeid[bodies]
     woken = ~at_rest  # an object awake at some point of some rollout
-    touched = np.zeros(n, dtype=bool)  # in contact with another object in some rollout
     for _ in range(cfg.n_hypotheses):
         factor = np.exp(rng.normal(0.0, cfg.mass_log_sigma, size=n))
         model.body_mass[:] = mass0
@@ -919,7 +835,6 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
             for chunk in np.diff(np.append(np.arange(0, nstep, mujoco.mjMINAWAKE), nstep)):
                 mujoco.mj_step(model, data, nstep=int(chunk))
                 woken |= data.tree_awake[trees].astype(bool)
-                _mark_touching(model, data, bodies, touched)
             total[k] += data.xpos[bodies] - origin
     # A group is disturbed as a whole (it also wakes as one: _link_sleeping_groups).
     woken = np.isin(groups, groups[woken])
@@ -928,13 +843,12 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
         raise PredictionFailure("the rollout diverged (non-finite positions)")
     dt = np.asarray(DISPLACEMENT_DT)
     states = np.where(woken | lost, "uncertain", np.where(grounded, "grounded", "secure"))
-    states[moving & ~lost & ~touched] = "detached"
     return [
         {
             "id": obj.object_id,
             # Secure (or grounded, debris on the floor): asleep through every rollout,
-            # nothing reached it; detached: it moves on its own and touches nothing else;
-            # uncertain: something did, or where it came to rest is only assumed.
+            # nothing reached it; uncertain: something did, or where it came to rest is
+            # only assumed.
             "attachment_state": str(states[i]),
             "displacements": np.column_stack([dt, mean[:, i]]).round(4).tolist(),
             "motion": f"mean of {cfg.n_hypotheses} MuJoCo rollouts",
