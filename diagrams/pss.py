@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from pss_drake.calibration_runs import workspace
 from pss_drake.conformal import Calibration, CalibrationSet, shipped_calibration
 from pss_drake.predictors.base import Predictor
 from pss_drake.predictors.oracle import OraclePredictor
@@ -43,6 +44,9 @@ def pss_perception(
         # rest, and the calibration scores it so. Without it, an object hidden for the
         # whole episode would make every occupancy the whole plane.
         inventory = placed_inventory(ctx.model, objects)
+        # The workspace the calibration covers: an answer that keeps an object out of it is
+        # of class "away" (conformal.answer_class).
+        region = workspace(ctx.case)
         camera = None
         if privileged_tracks:
             tracker = builder.AddNamedSystem(
@@ -63,10 +67,12 @@ def pss_perception(
                 latency=latency,
                 calibration=calibration,
                 filter_config=ctx.filter_config,
+                region=region,
             ),
         )
         occupancy = builder.AddNamedSystem(
-            "conformal_occupancy", ConformalOccupancy(inventory=inventory, calibration=calibration)
+            "conformal_occupancy",
+            ConformalOccupancy(inventory=inventory, calibration=calibration, region=region),
         )
         if camera is not None:
             builder.Connect(ctx.plant.GetOutputPort("state"), camera.GetInputPort("state"))

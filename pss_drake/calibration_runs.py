@@ -30,10 +30,12 @@ from pss_drake.conformal import (
     EVENT_CLASSES,
     TIME_TOLERANCE,
     IndexSet,
-    answer_class,
+    Region,
+    answer_classes,
     class_keys,
     index_set_config,
     position_errors,
+    within_reach,
 )
 from pss_drake.events import EventPrediction, Tracks
 from pss_drake.motion import ForecastError, MotionConfig, disk_nodes, forecast
@@ -150,7 +152,7 @@ def object_truth(
     return ObjectTruth(tuple(o.object_id for o in objects), times, xy, lowest)
 
 
-def workspace(case) -> tuple[float, float, float]:
+def workspace(case) -> Region:
     """The planar region the robot can reach in an episode of ``case``: ``(x_min, x_max,
     y_max)``, from :data:`WORKSPACE_MARGIN` behind the start to as far past the goal, within
     :data:`WORKSPACE_HALF_WIDTH` of the route line. An assumption about the closed loop, not
@@ -169,7 +171,7 @@ def trajectory_errors(
     inventory: Sequence[SceneObject],
     index_set: IndexSet,
     config: MotionConfig | None = None,
-    region: tuple[float, float, float] | None = None,
+    region: Region | None = None,
 ) -> np.ndarray:
     """Error entries ``(n_obj, n_obs, n_fut)`` of one trajectory (see
     :func:`~pss_drake.conformal.position_errors`).
@@ -204,14 +206,8 @@ def trajectory_errors(
         true_xy = truth.xy[np.maximum(at, 0)][:, truth_col]  # (n_fut, n, 2)
         true_low = truth.lowest[np.maximum(at, 0)][:, truth_col] <= config.low_height
         if region is not None:
-            x_min, x_max, y_max = region
             r = np.array([obj.radius for obj in inventory])[None]
-            reach = (
-                (true_xy[..., 0] + r >= x_min)
-                & (true_xy[..., 0] - r <= x_max)
-                & (np.abs(true_xy[..., 1]) - r <= y_max)
-            )
-            true_low = true_low & reach
+            true_low = true_low & within_reach(true_xy, r, region)
         predicted = np.full((len(ids), n_fut, 2), np.nan)
         has_disk = np.zeros((len(ids), n_fut), dtype=bool)
         record = by_time.get(round(float(t_k), 6))
@@ -236,7 +232,11 @@ def trajectory_errors(
 
 
 def trajectory_classes(
-    records: Sequence[PredictionRecord], inventory: Sequence[SceneObject], index_set: IndexSet
+    records: Sequence[PredictionRecord],
+    inventory: Sequence[SceneObject],
+    index_set: IndexSet,
+    region: Region | None = None,
+    config: MotionConfig | None = None,
 ) -> np.ndarray:
     """The event class of every answer at the index set's observation times, ``(n_obj,
     n_obs)`` indices into :data:`~pss_drake.conformal.EVENT_CLASSES`
@@ -244,7 +244,11 @@ def trajectory_classes(
     object without an answer at ``t_k`` (no record, an invalid answer, an object the case
     lacks) is filed as still: its entries are then +inf (no answer) or 0 (whole plane,
     absent), so its row changes no sigma it should not, and a missing answer still scores +inf.
+    With ``region`` (:func:`workspace`, as the occupancy is given it), an answer that keeps an
+    object out of it is ``away`` (:func:`~pss_drake.conformal.answer_classes`); one the motion
+    model cannot forecast is the whole plane, filed as still.
     """
+    config = config if config is not None else MotionConfig()
     n_obj, n_obs, _ = index_set.shape
     classes = np.zeros((n_obj, n_obs), dtype=np.int8)
     rows = {i: k for k, i in enumerate(index_set.object_ids)}
@@ -253,10 +257,13 @@ def trajectory_classes(
         record = by_time.get(round(float(t_k), 6))
         if record is None or not record.prediction.valid:
             continue
-        for obj in inventory:
-            try:
-                label = answer_class(record.prediction, record.tracks, obj.object_id)
-            except KeyError:
-                continue
+        present = [obj for obj in inventory if obj.object_id in rows]
+        try:
+            labels = answer_classes(
+                record.prediction, record.tracks, present, region=region, config=config
+            )
+        except (KeyError, ForecastError):
+            continue
+        for obj, label in zip(present, labels, strict=True):
             classes[rows[obj.object_id], o] = EVENT_CLASSES.index(label)
     return classes

@@ -16,7 +16,8 @@ horizon, or, in a class-split set, an answer of the other class); entries past t
 are ignored.
 
 The paper's sigma depends on the index only. pss-drake's may also depend on what the answer
-says of the object, still, moving, not measured yet, doubtful or grounded
+says of the object, still, moving, not measured yet, doubtful, grounded, lost from view or
+away from the robot's workspace
 (:func:`event_class`, :func:`answer_class`): the object ids of a class-split index set are
 keys ``object@class`` (:func:`class_keys`, :func:`split_by_class`), and the occupancy looks
 sigma up under the class of the answer it draws.
@@ -70,6 +71,7 @@ from pss_drake.motion import (
     forecast,
     latest_sample,
     native_future_times,
+    sample_age,
 )
 from pss_drake.occupancy import Occupancy, whole_plane
 from pss_drake.scenarios.base import SceneObject
@@ -92,21 +94,26 @@ The nodes next to a disk node carry real disks (:func:`~pss_drake.motion.disk_no
 interpolated disk only moves towards the parked centre while the object is high."""
 CALIBRATION_SCHEMA = "pss-drake-calibration"
 """The ``schema`` field of a calibration file."""
-CALIBRATION_VERSION = 4
+CALIBRATION_VERSION = 6
 """The version of the calibration file layout this code reads and writes (3: the event
 class ``doubtful``, and the ``quantile``: joint or per part; 4: the event class
-``grounded``)."""
+``grounded``; 5: the event class ``lost``; 6: the event class ``away``)."""
 _INF = "inf"
 """+∞ in a calibration file (JSON has no infinity)."""
 SHIPPED_CALIBRATION = "calibration.json"
 """The calibration the ``pss`` method uses, package data of :mod:`pss_drake.models`, made by
 ``pss-drake calibrate --out models/calibration.json``."""
-EVENT_CLASSES = ("still", "moving", "unseen", "doubtful", "grounded")
+EVENT_CLASSES = ("still", "moving", "unseen", "doubtful", "grounded", "lost", "away")
 """What an answer says of an object, and whether what it was made from accounts for it
 (:func:`event_class`, :func:`answer_class`); a class-split index set keeps one sigma row per
 object and class (:func:`class_key`)."""
 STILL_DISTANCE = 0.05
 """A displacement forecast that keeps the object within this of where it is says "still" [m]."""
+LOST_AGE = 0.5
+"""A displacement forecast of an object last seen moving more than this before ``t_k`` is
+``"lost"`` [s] (the world model's carry-on, :attr:`~pss_drake.motion.MotionConfig.carry_on`)."""
+LOST_SPEED = 0.1
+"""... moving: tracked at least this fast [m/s] (the world model's rest speed)."""
 CONFIDENT_STATES = ("secure", "grounded")
 """Attachment states of a "still" answer that is sure of it (others make it doubtful)."""
 CLASS_SEPARATOR = "@"
@@ -351,7 +358,44 @@ def event_class(event: ObjectEvent, measured: bool = True) -> str:
     return "moving"
 
 
-def answer_class(prediction: EventPrediction, tracks: Tracks, object_id: str) -> str:
+Region = tuple[float, float, float]
+"""The planar region an occupancy must cover, ``(x_min, x_max, y_max)``: from ``x_min`` to
+``x_max`` along the route line (the x axis), within ``y_max`` of it (the robot's workspace,
+:func:`~pss_drake.calibration_runs.workspace`)."""
+
+
+def within_reach(xy: np.ndarray, reach: np.ndarray | float, region: Region) -> np.ndarray:
+    """Whether a footprint of radius ``reach`` about planar centres ``xy`` (..., 2) reaches
+    into ``region`` (...) bool."""
+    x_min, x_max, y_max = region
+    xy = np.asarray(xy, dtype=float)
+    return (
+        (xy[..., 0] + reach >= x_min)
+        & (xy[..., 0] - reach <= x_max)
+        & (np.abs(xy[..., 1]) - reach <= y_max)
+    )
+
+
+def away_from(
+    forecasts: Sequence, inventory: Sequence[SceneObject], region: Region | None
+) -> np.ndarray:
+    """Which objects (n,) bool the forecasts (:func:`~pss_drake.motion.forecast`, one per
+    inventory object) keep out of ``region`` at every node: the disk ``r_j + spread`` about
+    the mean never reaches into it. None as ``region``: none."""
+    if region is None:
+        return np.zeros(len(inventory), dtype=bool)
+    return np.array(
+        [
+            not np.any(within_reach(f.mean_xy, o.radius + np.asarray(f.spread), region))
+            for f, o in zip(forecasts, inventory, strict=True)
+        ],
+        dtype=bool,
+    )
+
+
+def answer_class(
+    prediction: EventPrediction, tracks: Tracks, object_id: str, *, away: bool = False
+) -> str:
     """The class of ``prediction``'s answer for ``object_id``, given ``tracks`` (what the
     prediction was made from): :func:`event_class` (unseen when the object's track has no
     sample at or before ``t_k``), and a still answer is ``"doubtful"`` when the answer is not
@@ -361,7 +405,24 @@ def answer_class(prediction: EventPrediction, tracks: Tracks, object_id: str) ->
     the answer cannot account for what that one may do (the stack's ball rolling in
     unresolved; the chain's ball seen in one frame, then out of view while it strikes the
     first slab); a sure still displacement forecast of an object ``grounded`` (debris lying
-    on the floor, with nothing left to fall) is ``"grounded"``; ``"still"`` otherwise.
+    on the floor, with nothing left to fall) is ``"grounded"``; ``"still"`` otherwise. A
+    displacement forecast of an object last seen moving (at :data:`LOST_SPEED` or more) more
+    than :data:`LOST_AGE` before ``t_k`` is ``"lost"``, whatever it says: where the object
+    went since is only assumed (the world model takes a box to have come to rest where it
+    landed, and a ball to roll on).
+
+    The lost row keeps a domino that toppled across the route and was lost from view as it
+    landed, answered lying where it landed, apart from the standing dominoes of its row that
+    a strike toppled out of view while the answers kept them standing: in one row, the
+    fallen slab lying across the corridor took the standing ones' 1 m radius, and the robot
+    that had stepped aside for it stood inside its disk to the horizon.
+
+    A displacement forecast that keeps the object out of the robot's workspace at every node
+    (``away``, :func:`away_from`) is ``"away"``, before it is lost: the stack's target,
+    knocked off and rolling out of view, was answered "moving" for the rest of the episode,
+    and that row's 6 m radius, set by targets that bounced back across the route, covered the
+    robot standing 3 m from where the target was last seen rolling away. Its row's sigma is
+    the largest error of such answers where the object truly came into the workspace.
 
     The grounded row keeps fallen slabs and blocks, which only tracking error can move,
     apart from standing ones, which a strike the rollouts missed topples by a metre: in one
@@ -375,7 +436,13 @@ def answer_class(prediction: EventPrediction, tracks: Tracks, object_id: str) ->
     ``KeyError`` for an object the prediction or the tracks lack."""
     t_k = float(prediction.t_k)
     event = prediction.event(object_id)
-    label = event_class(event, latest_sample(tracks.get(object_id), t_k) >= 0)
+    track = tracks.get(object_id)
+    label = event_class(event, latest_sample(track, t_k) >= 0)
+    if label != "unseen" and event.mechanism == DISPLACEMENT:
+        if away:
+            return "away"
+        if _lost(track, t_k):
+            return "lost"
     if label != "still":
         return label
     if event.attachment_state not in CONFIDENT_STATES or any(
@@ -387,6 +454,14 @@ def answer_class(prediction: EventPrediction, tracks: Tracks, object_id: str) ->
     if event.mechanism == DISPLACEMENT and event.attachment_state == "grounded":
         return "grounded"
     return "still"
+
+
+def _lost(track, t_k: float) -> bool:
+    """Whether ``track``'s latest sample by ``t_k`` is older than :data:`LOST_AGE` and was
+    moving (:data:`LOST_SPEED`)."""
+    velocity = np.asarray(track.velocity, dtype=float)
+    moving = bool(np.all(np.isfinite(velocity))) and float(np.linalg.norm(velocity)) >= LOST_SPEED
+    return moving and sample_age(track, t_k) > LOST_AGE + 1e-9
 
 
 def class_key(object_id: str, event_class: str) -> str:
@@ -1099,19 +1174,61 @@ def _reject_constant(name: str) -> float:
 # ----------------------------------------------------------------------------- occupancy
 
 
+def occupancy_nodes(
+    prediction: EventPrediction, object_ids: Sequence[str], config: MotionConfig
+) -> np.ndarray | None:
+    """The future times after ``t_k`` the occupancy of ``prediction`` has nodes at (s, ``0``
+    first): the union of the objects' native future times
+    (:func:`~pss_drake.motion.native_future_times`); None when an object has no event."""
+    grids = [native_future_times(e, config) for e in prediction.events if e.object_id in object_ids]
+    if len(grids) < len(object_ids):
+        return None
+    if not grids:
+        return np.zeros(1)
+    return np.unique(np.round(np.concatenate(grids), TIME_DECIMALS))
+
+
+def answer_classes(
+    prediction: EventPrediction,
+    tracks: Tracks,
+    inventory: Sequence[SceneObject],
+    forecasts: Sequence | None = None,
+    region: Region | None = None,
+    config: MotionConfig | None = None,
+) -> list[str]:
+    """:func:`answer_class` of every inventory object, ``away`` where the forecasts keep it
+    out of ``region`` (:func:`away_from`). ``forecasts`` None: forecast at the occupancy's
+    nodes (:func:`occupancy_nodes`; only needed with a ``region``). Raises ``KeyError``,
+    :class:`~pss_drake.motion.ForecastError` as those do."""
+    ids = tuple(o.object_id for o in inventory)
+    if region is not None and forecasts is None:
+        config = config if config is not None else MotionConfig()
+        s = occupancy_nodes(prediction, ids, config)
+        if s is None:
+            raise KeyError(f"an object of {ids} has no event")
+        forecasts = forecast(prediction, tracks, inventory, config, future_times=s)
+    away = away_from(forecasts, inventory, region)
+    return [
+        answer_class(prediction, tracks, j, away=bool(a)) for j, a in zip(ids, away, strict=True)
+    ]
+
+
 def predicted_occupancy(
     prediction: EventPrediction,
     tracks: Tracks,
     inventory: Sequence[SceneObject],
     calibration: Calibration | None = None,
     config: MotionConfig | None = None,
+    region: Region | None = None,
 ) -> Occupancy:
     """The predicted occupancy: per inventory object, disks ``r_j + d_j + ρ_j`` about the mean.
 
     Nodes: the union of the objects' native future times (:func:`native_future_times`) after
     ``t_k``, ``t_k`` itself first; ``config`` None is :class:`MotionConfig`'s defaults.
     ``calibration`` None gives no conformal margin (ρ = 0, the
-    ``pss_no_conformal`` method). Nodes where the object is above the robot
+    ``pss_no_conformal`` method). ``region`` is the workspace the calibration covers (an
+    answer that keeps an object out of it is of class ``away``, :func:`answer_class`); None
+    files no answer away. Nodes where the object is above the robot
     (:func:`~pss_drake.motion.disk_nodes` false) get radius 0 at :data:`PARKED_CENTER`.
 
     The whole plane when the prediction is invalid, an inventory object has no event, track or
@@ -1125,18 +1242,18 @@ def predicted_occupancy(
         return whole_plane(t_k, ids)
     if calibration is not None and not math.isfinite(calibration.q_hat):
         return whole_plane(t_k, ids)
-    grids = [native_future_times(e, config) for e in prediction.events if e.object_id in ids]
-    if len(grids) < len(ids):
+    s = occupancy_nodes(prediction, ids, config)
+    if s is None:
         return whole_plane(t_k, ids)
     if not ids:
         return Occupancy.empty(t_k)
-    s = np.unique(np.round(np.concatenate(grids), TIME_DECIMALS))
     try:
         forecasts = forecast(prediction, tracks, inventory, config, future_times=s)
         rho = np.zeros((len(ids), s.size))
         if calibration is not None:
+            classes = answer_classes(prediction, tracks, inventory, forecasts, region)
             rho = np.stack(
-                [calibration.rho(j, t_k, s, answer_class(prediction, tracks, j)) for j in ids]
+                [calibration.rho(j, t_k, s, c) for j, c in zip(ids, classes, strict=True)]
             )
     except (ForecastError, CalibrationError, KeyError):
         return whole_plane(t_k, ids)

@@ -8,7 +8,7 @@ from collections.abc import Sequence
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import Context, LeafSystem
 
-from pss_drake.conformal import Calibration, predicted_occupancy
+from pss_drake.conformal import Calibration, Region, predicted_occupancy
 from pss_drake.events import EventPrediction, Tracks
 from pss_drake.motion import MotionConfig
 from pss_drake.occupancy import Occupancy, whole_plane
@@ -39,6 +39,9 @@ class ConformalOccupancy(LeafSystem):
       prediction is invalid, an object is missing or the calibration gives no radius.
 
     ``calibration`` None gives no conformal margin (the ``pss_no_conformal`` method).
+    ``region`` is the workspace the calibration covers,
+    :func:`~pss_drake.calibration_runs.workspace` of the case (answers that keep an object
+    out of it are of class ``away``); None files no answer away.
     """
 
     def __init__(
@@ -47,11 +50,13 @@ class ConformalOccupancy(LeafSystem):
         inventory: Sequence[SceneObject],
         calibration: Calibration | None = None,
         config: MotionConfig | None = None,
+        region: Region | None = None,
     ) -> None:
         super().__init__()
         self.set_name("ConformalOccupancy")
         self._inventory = tuple(inventory)
         self._calibration = calibration
+        self._region = None if region is None else tuple(float(v) for v in region)
         self._config = config if config is not None else MotionConfig()
         self._prediction = self.DeclareAbstractInputPort(
             "prediction",
@@ -97,6 +102,6 @@ class ConformalOccupancy(LeafSystem):
                 f"got {type(tracks).__name__}"
             )
         occupancy: Occupancy = predicted_occupancy(
-            prediction, tracks, self._inventory, self._calibration, self._config
+            prediction, tracks, self._inventory, self._calibration, self._config, self._region
         )
         output.set_value(occupancy)

@@ -12,7 +12,7 @@ from pydrake.systems.framework import Context, EventStatus, LeafSystem, State
 
 from pss_drake.camera import RgbdFrame
 from pss_drake.cbf import FilterConfig, backup_margins, occupancy_grid
-from pss_drake.conformal import Calibration, predicted_occupancy
+from pss_drake.conformal import Calibration, Region, predicted_occupancy
 from pss_drake.dynamics import DoubleIntegratorBrakeFlow
 from pss_drake.events import EventPrediction, Tracks
 from pss_drake.motion import MotionConfig
@@ -59,6 +59,9 @@ class EventPredictor(LeafSystem):
     - ``planar_state``: ``[x, y, vx, vy]`` of the filter (optional: without it the
       recoverability check is skipped).
     - ``prediction``: the :class:`~pss_drake.events.EventPrediction` in force.
+
+    ``calibration`` and ``region`` are the occupancy's (:class:`ConformalOccupancy`), with
+    which the recoverability check draws a candidate answer.
     """
 
     def __init__(
@@ -75,6 +78,7 @@ class EventPredictor(LeafSystem):
         motion: MotionConfig | None = None,
         filter_config: FilterConfig | None = None,
         acceptance: AcceptanceConfig | None = None,
+        region: Region | None = None,
     ) -> None:
         super().__init__()
         for name, value in (("period", period), ("latency", latency)):
@@ -89,6 +93,7 @@ class EventPredictor(LeafSystem):
         self._latency = latency
         self._n_frames = frames
         self._calibration = calibration
+        self._region = None if region is None else tuple(float(v) for v in region)
         self._motion = motion or MotionConfig()
         self._filter_config = filter_config or FilterConfig()
         self._flow = DoubleIntegratorBrakeFlow(self._filter_config.backup)
@@ -127,7 +132,7 @@ class EventPredictor(LeafSystem):
 
         def check(candidate: EventPrediction) -> bool:
             occupancy = predicted_occupancy(
-                candidate, tracks, self._inventory, self._calibration, self._motion
+                candidate, tracks, self._inventory, self._calibration, self._motion, self._region
             )
             if occupancy.is_whole_plane:
                 return False

@@ -262,14 +262,19 @@ def test_calibrate_command_end_to_end(tmp_path, capsys):
     _, read, _ = load_trajectory(path)
     np.testing.assert_array_equal(read[0, :2], 0)
     np.testing.assert_array_equal(read[:, 2:], classes[:, 2:])
-    # A stack or dominoes file older than format 6 is refused: some of its still answers
-    # would now be grounded.
+    # A ceiling file of format 6 is read as it is (its answers cannot be lost) ...
+    with np.load(path) as f:
+        meta = {**json.loads(str(f["meta"])), "format": 6}
+        np.savez_compressed(path, errors=f["errors"], classes=read, meta=json.dumps(meta))
+    np.testing.assert_array_equal(load_trajectory(path)[1], read)
+    # ... but a stack or dominoes file older than format 7 is refused: some of its answers
+    # would now be lost.
     route = trajectory_path(args.dir, 1)
     with np.load(route) as f:
-        meta = {**json.loads(str(f["meta"])), "format": 5}
+        meta = {**json.loads(str(f["meta"])), "format": 6}
         assert meta["scenario"] != "ceiling"
         np.savez_compressed(route, errors=f["errors"], classes=f["classes"], meta=json.dumps(meta))
-    with pytest.raises(ValueError, match="format 5"):
+    with pytest.raises(ValueError, match="format 6"):
         load_trajectory(route)
     # A trajectory file of the earlier format (no event classes) is refused, not misread.
     old = trajectory_path(args.dir, 2)

@@ -15,6 +15,8 @@ from pss_drake.conformal import (
     CALIBRATION_VERSION,
     CEILING_INDEX,
     EVENT_CLASSES,
+    LOST_AGE,
+    LOST_SPEED,
     PARKED_CENTER,
     ROUTE_INDEX,
     SIGMA_FLOOR,
@@ -647,6 +649,38 @@ def test_a_still_answer_is_doubtful_when_what_it_was_made_from_says_so():
     assert answer_class(PREDICTION, blind, "ball") == "moving"
 
 
+def _aged(track, age):
+    """``track`` with its samples ``age`` s older."""
+    return dataclasses.replace(track, times=track.times - age, last_seen=track.last_seen - age)
+
+
+def test_a_forecast_of_an_object_last_seen_moving_long_ago_is_lost():
+    rest = np.zeros((5, 4))
+    rest[:, 0] = ROWS[:, 0]
+    panel, ball = TRACKS.get("panel"), TRACKS.get("ball")  # the ball tracked at 0.63 m/s
+
+    def cls(event, ball_track):
+        return answer_class(
+            EventPrediction(T_K, (PANEL_EVENT, event)), Tracks(T_K, (panel, ball_track)), "ball"
+        )
+
+    resting = ObjectEvent("ball", "uncertain", "displacement", None, rest)
+    for event in (BALL_EVENT, resting, dataclasses.replace(resting, attachment_state="grounded")):
+        # Last seen moving more than LOST_AGE ago: lost, whatever the forecast says.
+        assert cls(event, _aged(ball, LOST_AGE + 0.05)) == "lost"
+        # Seen within LOST_AGE: what the forecast says.
+        assert cls(event, _aged(ball, LOST_AGE - 0.05)) != "lost"
+    # Last seen at rest, however long ago: not lost.
+    still = dataclasses.replace(ball, velocity=np.array([0.5 * LOST_SPEED, 0.0, 0.0]))
+    assert cls(resting, _aged(still, 3.0)) == "doubtful"
+    # Only displacement forecasts: the ceiling's rule answers keep their classes.
+    stale_panel = _aged(dataclasses.replace(panel, velocity=np.array([0.0, 0.0, -2.0])), 2.0)
+    fallen = EventPrediction(T_K, (ObjectEvent("panel", "grounded", "rest", None, None),))
+    assert answer_class(fallen, Tracks(T_K, (stale_panel,)), "panel") == "still"
+    # Not measured yet: unseen.
+    assert cls(BALL_EVENT, _never_seen("ball")) == "unseen"
+
+
 def test_split_by_class_files_each_entry_under_its_answer_class():
     rng = np.random.default_rng(0)
     errors = rng.uniform(0.0, 1.0, size=(4, 2, 3, 5))
@@ -673,7 +707,7 @@ def test_split_by_class_files_each_entry_under_its_answer_class():
 def test_a_class_split_calibration_looks_sigma_up_under_the_answer_class():
     keys = class_keys(("panel", "ball"))
     assert keys == tuple(f"{o}@{c}" for o in ("panel", "ball") for c in EVENT_CLASSES)
-    assert EVENT_CLASSES == ("still", "moving", "unseen", "doubtful", "grounded")
+    assert EVENT_CLASSES == ("still", "moving", "unseen", "doubtful", "grounded", "lost", "away")
     row = {c: keys.index(f"ball@{c}") for c in EVENT_CLASSES}
     cal = _calibration(object_ids=keys)
     assert cal.index_set.class_split and not _calibration().index_set.class_split
