@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pss_drake.calibration_runs import WORKSPACE_HALF_WIDTH
+from pss_drake.monitor import ROBOT_RADIUS
 from pss_drake.scenarios.registry import SCENARIOS
 
 from .batch import latest_rows
@@ -84,7 +86,18 @@ def _group(rows: list[dict]) -> dict:
         "goal_rate": float(np.mean([bool(r["goal_reached"]) for r in ok])),
         "median_time_to_goal": float(np.median(times)) if times else None,
         "realtime_factor_median": float(np.median([r["realtime_factor"] for r in ok])),
+        "left_workspace_rate": _left_workspace(ok),
     }
+
+
+def _left_workspace(rows: list[dict]) -> float | None:
+    """The share of ``rows`` whose robot left the workspace the calibration covers (its body
+    strayed more than :data:`~pss_drake.calibration_runs.WORKSPACE_HALF_WIDTH` from the route
+    line), over the rows that record the route offset (None if none do)."""
+    offsets = [r["max_route_offset"] for r in rows if r.get("max_route_offset") is not None]
+    if not offsets:
+        return None
+    return float(np.mean(np.asarray(offsets) + ROBOT_RADIUS > WORKSPACE_HALF_WIDTH))
 
 
 def _pct(x: float | None) -> str:
@@ -93,13 +106,15 @@ def _pct(x: float | None) -> str:
 
 def markdown_table(summary: dict) -> str:
     lines = [
-        "| method | scope | n | safe | 95 % CI | goal | median time to goal |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        "| method | scope | n | safe | 95 % CI | goal | median time to goal | left workspace |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for method, groups in summary.items():
         for scope, g in groups.items():
             if g.get("unavailable") and scope == "all":
-                lines.append(f"| {method} | all | n/a (unavailable) | n/a | n/a | n/a | n/a |")
+                lines.append(
+                    f"| {method} | all | n/a (unavailable) | n/a | n/a | n/a | n/a | n/a |"
+                )
                 continue
             if g["n"] == 0 and not g["errors"]:
                 continue
@@ -109,7 +124,7 @@ def markdown_table(summary: dict) -> str:
             ttg_text = "n/a" if ttg is None else f"{ttg:.1f} s"
             lines.append(
                 f"| {method} | {scope} | {n} | {_pct(g['safe_rate'])} | {ci}"
-                f" | {_pct(g['goal_rate'])} | {ttg_text} |"
+                f" | {_pct(g['goal_rate'])} | {ttg_text} | {_pct(g.get('left_workspace_rate'))} |"
             )
     return "\n".join(lines)
 
@@ -161,6 +176,7 @@ RESULT_COLUMNS = (
     "goal_reached",
     "time_to_goal",
     "min_clearance",
+    "max_route_offset",
     "first_hazard_contact_time",
     "fell",
     "sim_time",
@@ -209,7 +225,15 @@ def main(args: argparse.Namespace) -> int:
             json.dumps(
                 {
                     m: {
-                        k: g["all"][k] for k in ("safe_rate", "ci_low", "ci_high", "goal_rate", "n")
+                        k: g["all"].get(k)
+                        for k in (
+                            "safe_rate",
+                            "ci_low",
+                            "ci_high",
+                            "goal_rate",
+                            "n",
+                            "left_workspace_rate",
+                        )
                     }
                     for m, g in summary.items()
                 }

@@ -22,7 +22,8 @@ ROBOT_RADIUS = 0.403
 # Layout of the monitor's state vector.
 HAZARD_CONTACT, FIXED_CONTACT, GOAL_REACHED, TIME_TO_GOAL, MIN_CLEARANCE = range(5)
 FIRST_INTERVENTION, INFEASIBLE_TICKS, FELL, FIRST_HAZARD_CONTACT, TICKS = range(5, 10)
-MONITOR_STATE_SIZE = 10
+MAX_ROUTE_OFFSET = 10
+MONITOR_STATE_SIZE = 11
 
 
 def initial_monitor_state() -> np.ndarray:
@@ -60,7 +61,10 @@ def update_monitor(
 
     Clearance is planar: distance from the robot's centre to each object's current footprint
     disk (centre, radius), minus ``ROBOT_RADIUS``, over the objects low enough to touch the
-    robot (lowest point <= ADMIT_HEIGHT); negative means overlapping footprints.
+    robot (lowest point <= ADMIT_HEIGHT); negative means overlapping footprints. The route
+    offset is how far the robot's centre strays from the route line (the x axis), the
+    largest over the episode: a detour's width, against the workspace the calibration covers
+    (:func:`~pss_drake.calibration_runs.workspace`).
     """
     s = np.array(state, dtype=float)
     if contacts.involving(geoms.robot, geoms.hazard).size:
@@ -84,6 +88,7 @@ def update_monitor(
     if fallen(base_pose):
         s[FELL] = 1.0
     s[TICKS] += 1.0
+    s[MAX_ROUTE_OFFSET] = max(s[MAX_ROUTE_OFFSET], abs(float(position[1])))
     return s
 
 
@@ -106,4 +111,5 @@ def outcome(state: np.ndarray) -> dict:
         "first_hazard_contact_time": optional(state[FIRST_HAZARD_CONTACT]),
         "filter_infeasible_ticks": int(state[INFEASIBLE_TICKS]),
         "fell": bool(state[FELL]),
+        "max_route_offset": float(state[MAX_ROUTE_OFFSET]),
     }

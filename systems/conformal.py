@@ -78,6 +78,11 @@ class ConformalOccupancy(LeafSystem):
         return self._inventory
 
     @property
+    def region(self) -> Region | None:
+        """The workspace the calibration covers (None: no answer is away)."""
+        return self._region
+
+    @property
     def calibration(self) -> Calibration | None:
         return self._calibration
 

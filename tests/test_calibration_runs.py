@@ -158,6 +158,12 @@ def test_answer_classes_follow_the_index_set():
     # everything else (invalid, no answer, absent) is filed as still.
     moving, doubtful = EVENT_CLASSES.index("moving"), EVENT_CLASSES.index("doubtful")
     np.testing.assert_array_equal(classes, [[moving, 0, 0], [doubtful, 0, 0], [0, 0, 0]])
+    # Given the workspace, the box at x = 5 beyond its end is answered away; the ball, within
+    # it, keeps its class.
+    away = EVENT_CLASSES.index("away")
+    region = (-1.0, 3.0, 1.0)
+    classes = trajectory_classes(_ball_and_box_records(), [BALL, BOX], INDEX, region=region)
+    np.testing.assert_array_equal(classes, [[moving, 0, 0], [away, 0, 0], [0, 0, 0]])
 
 
 def test_a_low_object_the_answer_keeps_up_is_uncoverable():

@@ -25,6 +25,8 @@ from pss_drake.conformal import (
     CalibrationSet,
     IndexSet,
     answer_class,
+    answer_classes,
+    away_from,
     calibrate,
     calibrate_set,
     calibration_to_dict,
@@ -43,6 +45,7 @@ from pss_drake.conformal import (
     sigma_lookup,
     sigma_table,
     split_by_class,
+    within_reach,
 )
 from pss_drake.events import EventPrediction, ObjectEvent, ObjectTrack, Tracks
 from pss_drake.motion import MotionConfig, disk_nodes, forecast
@@ -679,6 +682,60 @@ def test_a_forecast_of_an_object_last_seen_moving_long_ago_is_lost():
     assert answer_class(fallen, Tracks(T_K, (stale_panel,)), "panel") == "still"
     # Not measured yet: unseen.
     assert cls(BALL_EVENT, _never_seen("ball")) == "unseen"
+
+
+def test_within_reach_of_the_workspace():
+    region = (-1.0, 4.0, 1.0)
+    xy = np.array([[0.0, 0.0], [0.0, 1.4], [0.0, -1.4], [-1.4, 0.0], [4.5, 0.0], [2.0, 3.0]])
+    np.testing.assert_array_equal(
+        within_reach(xy, 0.5, region), [True, True, True, True, True, False]
+    )
+    np.testing.assert_array_equal(
+        within_reach(xy, 0.3, region), [True, False, False, False, False, False]
+    )
+
+
+def test_a_forecast_that_keeps_the_object_out_of_the_workspace_is_away():
+    # The ball is forecast from (0, 1) out along +y (ROWS): beside a workspace 0.2 m either
+    # side of the route it never reaches into it; within 1.5 m it does.
+    beside, across = (-1.0, 4.0, 0.2), (-1.0, 4.0, 1.5)
+    fs = forecast(PREDICTION, TRACKS, [PANEL, BALL])
+    np.testing.assert_array_equal(away_from(fs, [PANEL, BALL], beside), [False, True])
+    np.testing.assert_array_equal(away_from(fs, [PANEL, BALL], across), [False, False])
+    np.testing.assert_array_equal(away_from(fs, [PANEL, BALL], None), [False, False])
+    # The panel (a release interval, not a displacement forecast) is never away.
+    assert answer_classes(PREDICTION, TRACKS, [PANEL, BALL], region=beside) == [
+        "moving",
+        "away",
+    ]
+    assert answer_classes(PREDICTION, TRACKS, [PANEL, BALL], region=across) == [
+        "moving",
+        "moving",
+    ]
+    assert answer_classes(PREDICTION, TRACKS, [PANEL, BALL]) == ["moving", "moving"]
+    # Away comes before lost; an object not measured yet stays unseen.
+    ball = TRACKS.get("ball")
+    stale = Tracks(T_K, (TRACKS.get("panel"), _aged(ball, LOST_AGE + 0.5)))
+    assert answer_class(PREDICTION, stale, "ball") == "lost"
+    assert answer_class(PREDICTION, stale, "ball", away=True) == "away"
+    unseen = Tracks(T_K, (TRACKS.get("panel"), _never_seen("ball")))
+    assert answer_class(PREDICTION, unseen, "ball", away=True) == "unseen"
+    # The occupancy looks the away ball up in its own row, given the workspace.
+    keys = class_keys(("panel", "ball"))
+    cal = _calibration(object_ids=keys)
+    row = {c: keys.index(f"ball@{c}") for c in EVENT_CLASSES}
+    near = predicted_occupancy(PREDICTION, TRACKS, [PANEL, BALL], cal)
+    far = predicted_occupancy(PREDICTION, TRACKS, [PANEL, BALL], cal, region=beside)
+    at = np.isclose(far.times - T_K, 0.5)
+    rho = far.radii[1, at] - near.radii[1, at]
+    np.testing.assert_allclose(
+        rho, 2.0 * (cal.sigma[row["away"], 1, 1] - cal.sigma[row["moving"], 1, 1])
+    )
+    np.testing.assert_array_equal(far.radii[0], near.radii[0])
+    # So does the system, given the same region.
+    system = ConformalOccupancy(inventory=[PANEL, BALL], calibration=cal, region=beside)
+    occupancy = system.GetOutputPort("occupancy").Eval(_fixed(system))
+    np.testing.assert_allclose(occupancy.radii, far.radii)
 
 
 def test_split_by_class_files_each_entry_under_its_answer_class():

@@ -129,6 +129,20 @@ def test_monitor_classifies_contacts_and_records_goal_and_interventions():
     )
     row = outcome(state)
     assert row["fixed_obstacle_contact"] and row["goal_reached"] and row["time_to_goal"] == 5.0
+    # The widest the robot strayed from the route line (y = 0), kept once it returns.
+    assert row["max_route_offset"] == pytest.approx(0.1)
+    state = update_monitor(
+        state,
+        t=5.02,
+        contacts=floor_only,
+        planar_state=np.array([2.9, -0.4, 0, 0]),
+        intervened=False,
+        **common,
+    )
+    state = update_monitor(
+        state, t=5.04, contacts=floor_only, planar_state=np.zeros(4), intervened=False, **common
+    )
+    assert outcome(state)["max_route_offset"] == pytest.approx(0.4)
 
 
 # -- episodes --------------------------------------------------------------------------
@@ -245,9 +259,13 @@ def test_cluster_bootstrap_and_summary(tmp_path, capsys):
         for pose in range(5):
             for method in ("a", "b"):
                 safe = bool(rng.random() < (p_safe if method == "a" else 1.0))
+                # Method a's pose-0 robots detour 0.8 m off the route: their bodies leave the
+                # 1 m workspace. Method b's rows do not record it.
+                offset = {"max_route_offset": 0.8 if pose == 0 else 0.1} if method == "a" else {}
                 append_row(
                     tmp_path,
                     {
+                        **offset,
                         "case_id": f"c{case}_p{pose}",
                         "base_case": f"c{case}",
                         "scenario": "stack",
@@ -267,6 +285,7 @@ def test_cluster_bootstrap_and_summary(tmp_path, capsys):
     assert a["n"] == 50 and a["ci_low"] <= a["safe_rate"] <= a["ci_high"]
     assert a["ci_high"] - a["ci_low"] > 0.1
     assert b["safe_rate"] == 1.0 and b["ci_low"] == b["ci_high"] == 1.0
+    assert a["left_workspace_rate"] == pytest.approx(0.2) and b["left_workspace_rate"] is None
     assert (tmp_path / "safe_rate.png").read_bytes()[:4] == b"\x89PNG"
     assert "| a | stack |" in (tmp_path / "summary.md").read_text()
     assert (tmp_path / "results.csv").read_text().startswith("case_id,base_case,")

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
 
-from pss_drake.calibration_runs import scenario_index_set
+from pss_drake.calibration_runs import scenario_index_set, workspace
 from pss_drake.conformal import (
     N_CAL,
     CalibrationError,
@@ -57,6 +57,8 @@ def test_pss_episode_adds_the_calibrated_margin():
     root = simulator.get_context()
     occupancy_system = episode.diagram.GetSubsystemByName("conformal_occupancy")
     assert occupancy_system.calibration is cal.part("ceiling")
+    # Answers that keep an object out of the calibrated workspace are looked up as away.
+    assert occupancy_system.region == workspace(case_by_id("ceiling_03"))
     context = occupancy_system.GetMyContextFromRoot(root)
     occupancy = occupancy_system.GetOutputPort("occupancy").Eval(context)
     prediction = occupancy_system.GetInputPort("prediction").Eval(context)
