@@ -422,7 +422,10 @@ def answer_class(
     knocked off and rolling out of view, was answered "moving" for the rest of the episode,
     and that row's 6 m radius, set by targets that bounced back across the route, covered the
     robot standing 3 m from where the target was last seen rolling away. Its row's sigma is
-    the largest error of such answers where the object truly came into the workspace.
+    the largest error of such answers where the object truly came into the workspace. An
+    object with fewer than two samples by ``t_k`` (no measured velocity) is never away: the
+    stack's ball, seen once beyond the goal as it rolled in, was answered at rest there and
+    came 3 m into the workspace, which gave every later ball rolling away a 4 m disk.
 
     The grounded row keeps fallen slabs and blocks, which only tracking error can move,
     apart from standing ones, which a strike the rollouts missed topples by a metre: in one
@@ -439,7 +442,7 @@ def answer_class(
     track = tracks.get(object_id)
     label = event_class(event, latest_sample(track, t_k) >= 0)
     if label != "unseen" and event.mechanism == DISPLACEMENT:
-        if away:
+        if away and latest_sample(track, t_k) >= 1:
             return "away"
         if _lost(track, t_k):
             return "lost"

@@ -32,10 +32,11 @@ KNOTS = np.array([0.5, 1.0, 1.5])
 
 
 def _track(object_id, centre, t_k):
+    """Seen at rest at ``centre`` in two frames up to ``t_k``."""
     return ObjectTrack(
         object_id,
-        np.array([t_k]),
-        np.asarray(centre, dtype=float).reshape(1, 3),
+        np.array([t_k - 0.05, t_k]),
+        np.tile(np.asarray(centre, dtype=float), (2, 1)),
         np.full(3, 0.3),
         np.zeros(3),
         True,

@@ -720,6 +720,9 @@ def test_a_forecast_that_keeps_the_object_out_of_the_workspace_is_away():
     assert answer_class(PREDICTION, stale, "ball", away=True) == "away"
     unseen = Tracks(T_K, (TRACKS.get("panel"), _never_seen("ball")))
     assert answer_class(PREDICTION, unseen, "ball", away=True) == "unseen"
+    # Seen once (no measured velocity): not away, whatever the forecast says.
+    once = Tracks(T_K, (TRACKS.get("panel"), _seen_once(ball)))
+    assert answer_class(PREDICTION, once, "ball", away=True) == "moving"
     # The occupancy looks the away ball up in its own row, given the workspace.
     keys = class_keys(("panel", "ball"))
     cal = _calibration(object_ids=keys)
