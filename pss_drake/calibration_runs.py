@@ -51,8 +51,8 @@ TRUTH_PERIOD = 0.1
 WORKSPACE_MARGIN = 1.0
 """The workspace reaches this far behind the start and past the goal, m."""
 WORKSPACE_HALF_WIDTH = 1.0
-"""... and this far either side of the route line, m (the Go1 is ~0.3 m wide and keeps
-within ~0.1 m of the line)."""
+"""... and this far either side of the route line, m. Narrower than where the robot goes:
+the waypoint planner's detours round a disk are as wide as the disk (see :func:`workspace`)."""
 CALIBRATED_OBJECTS = {
     "ceiling": ("panel",),
     "stack": ("block0", "block1", "block2", "block3", "target", "ball"),
@@ -153,11 +153,13 @@ def object_truth(
 
 
 def workspace(case) -> Region:
-    """The planar region the robot can reach in an episode of ``case``: ``(x_min, x_max,
+    """The planar region the calibration covers in an episode of ``case``: ``(x_min, x_max,
     y_max)``, from :data:`WORKSPACE_MARGIN` behind the start to as far past the goal, within
-    :data:`WORKSPACE_HALF_WIDTH` of the route line. An assumption about the closed loop, not
-    checked per episode: the Backup CBF only brakes, and the waypoint planner's detours
-    around debris stay within it."""
+    :data:`WORKSPACE_HALF_WIDTH` of the route line. Meant as where the robot can reach, an
+    assumption about the closed loop that does not hold: each result row's
+    ``max_route_offset`` measures it, and in the 2026-12-13 benchmark the robot's body left
+    this region in 67 % of the ``pss`` episodes (the waypoint planner's detours round a disk
+    are as wide as the disk). Objects met out there are not covered by the guarantee."""
     return (
         float(case.start_x) - WORKSPACE_MARGIN,
         float(case.goal[0]) + WORKSPACE_MARGIN,
