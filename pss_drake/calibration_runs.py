@@ -259,13 +259,12 @@ def trajectory_classes(
         record = by_time.get(round(float(t_k), 6))
         if record is None or not record.prediction.valid:
             continue
-        present = [obj for obj in inventory if obj.object_id in rows]
         try:
             labels = answer_classes(
-                record.prediction, record.tracks, present, region=region, config=config
+                record.prediction, record.tracks, inventory, region=region, config=config
             )
         except (KeyError, ForecastError):
             continue
-        for obj, label in zip(present, labels, strict=True):
+        for obj, label in zip(inventory, labels, strict=True):
             classes[rows[obj.object_id], o] = EVENT_CLASSES.index(label)
     return classes

@@ -440,9 +440,10 @@ def answer_class(
     t_k = float(prediction.t_k)
     event = prediction.event(object_id)
     track = tracks.get(object_id)
-    label = event_class(event, latest_sample(track, t_k) >= 0)
+    latest = latest_sample(track, t_k)  # index of the latest sample by t_k, -1 for none
+    label = event_class(event, latest >= 0)
     if label != "unseen" and event.mechanism == DISPLACEMENT:
-        if away and latest_sample(track, t_k) >= 1:
+        if away and latest >= 1:
             return "away"
         if _lost(track, t_k):
             return "lost"
