@@ -55,4 +55,4 @@ benchmark: $(VENV)/.installed assets
 
 # The shipped conformal calibration (1480 trajectories, ~60 min on 2 cores) and its coverage.
 calibrate: $(VENV)/.installed assets
-	MUJOCO_GL=egl $(VENV)/bin/pss-drake calibrate --workers 2 --coverage --out models/calibration.json
+	MUJOCO_GL=egl $(VENV)/bin/pss-drake calibrate --workers 2 --coverage --resplits 1000 --out models/calibration.json

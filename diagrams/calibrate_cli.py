@@ -26,6 +26,7 @@ from .calibration import (
     generate,
     held_out_coverage,
     load_trajectory,
+    resplit_coverage,
     trajectory_path,
 )
 
@@ -73,7 +74,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=SIGMA_POOLINGS,
         default="row",
         help="sigma per index-set row over all its times (default), per index entry (paper),"
-        " or per row and observation time",
+        " per row and observation time, or per row and future time (lead)",
     )
     parser.add_argument(
         "--quantile",
@@ -81,6 +82,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="joint",
         help="one joint q_hat of all the scores (default), or a q_hat per scenario from its"
         " own scores (coverage scenario by scenario)",
+    )
+    parser.add_argument(
+        "--resplits",
+        type=int,
+        default=0,
+        metavar="K",
+        help="with --coverage: also shuffle the calibration and held-out trajectories K times"
+        " (sigma fixed), recalibrate q_hat on each shuffle's first N_cal and report the spread"
+        " of the others' coverage",
     )
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
 
@@ -118,6 +128,8 @@ def _coverage_dict(c) -> dict:
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.resplits < 0 or (args.resplits and not args.coverage):
+        raise SystemExit("pss-drake calibrate: --resplits K needs --coverage and K >= 0")
     n_fit = args.n_train + args.n_cal
     test = range(n_fit, n_fit + args.n_test)
     indices = list(range(0 if args.calibration is None else n_fit, n_fit))
@@ -163,6 +175,20 @@ def main(args: argparse.Namespace) -> int:
             "overall": _coverage_dict(report.overall),
             **{k: _coverage_dict(v) for k, v in report.per_scenario.items()},
         }
+        if args.resplits > 0:
+            resplit = resplit_coverage(
+                args.dir, calibration, range(args.n_train, n_fit + args.n_test), args.resplits
+            )
+            lo, hi = resplit.quantiles()
+            figures["resplit_coverage"] = {
+                "resplits": args.resplits,
+                "n_cal": resplit.n_cal,
+                "n_test": resplit.n_test,
+                "mean": resplit.mean,
+                "p05": lo,
+                "p95": hi,
+                "below_target": resplit.below_target,
+            }
     if args.json:
         print(json.dumps(figures, indent=2))
         return 0
@@ -193,4 +219,11 @@ def main(args: argparse.Namespace) -> int:
                 f"coverage {k:9s} {c['covered']}/{c['n']} = {c['rate']:.3f} "
                 f"(95 % Clopper-Pearson [{lo:.3f}, {hi:.3f}])"
             )
+    if "resplit_coverage" in figures:
+        r = figures["resplit_coverage"]
+        print(
+            f"coverage over {r['resplits']} random re-splits ({r['n_cal']} calibration, "
+            f"{r['n_test']} held out): mean {r['mean']:.3f}, 5-95 % {r['p05']:.3f}-"
+            f"{r['p95']:.3f}, below {1 - calibration.delta:.2f} in {100 * r['below_target']:.0f} %"
+        )
     return 0

@@ -48,6 +48,7 @@ from pss_drake.conformal import (
     calibrate_set,
     coverage_of_counts,
     coverage_of_scores,
+    q_hat,
     scores,
     split_by_class,
 )
@@ -374,3 +375,72 @@ def held_out_coverage(
         sum(c.covered for c in per.values()), sum(c.n for c in per.values()), confidence
     )
     return CoverageReport(overall, per)
+
+
+@dataclass(frozen=True)
+class ResplitReport:
+    """Held-out joint coverage over random re-splits of the same trajectories."""
+
+    rates: np.ndarray
+    """Coverage of each re-split's held-out trajectories (n_resplits,)."""
+    n_cal: int
+    n_test: int
+    target: float
+    """1 − δ."""
+
+    @property
+    def mean(self) -> float:
+        return float(np.mean(self.rates))
+
+    def quantiles(self, q=(0.05, 0.95)) -> tuple[float, ...]:
+        return tuple(float(v) for v in np.quantile(self.rates, q))
+
+    @property
+    def below_target(self) -> float:
+        """Fraction of the re-splits whose held-out coverage is below 1 − δ."""
+        return float(np.mean(self.rates < self.target - 1e-12))
+
+
+def resplit_coverage(
+    directory: Path,
+    calibration: CalibrationSet,
+    indices: Iterable[int],
+    n_resplits: int = 1000,
+    seed: int = 0,
+) -> ResplitReport:
+    """Split conformal's coverage is a statement about the draw of the calibration set:
+    one fixed held-out split is one sample of it. This shuffles the trajectories ``indices``
+    (the calibration and held-out ones; the training ones, and so sigma, stay fixed)
+    ``n_resplits`` times, takes the first ``calibration.n_cal`` of each shuffle as the
+    calibration set (q_hat joint or per part, as ``calibration`` does, same delta) and
+    reports the joint coverage of the others."""
+    indices = list(indices)
+    n_cal = calibration.n_cal
+    if not 0 < n_cal < len(indices):
+        raise ValueError(f"{len(indices)} trajectories cannot be re-split into {n_cal} + rest")
+    split = {calibration.part(s).index_set.class_split for s in calibration.parts}
+    if len(split) != 1:
+        raise ValueError("a calibration set with both class-split and plain parts")
+    class_split = split.pop()
+    score, part = [], []
+    for i in indices:
+        errors, _ = _gather(directory, [i], class_split)
+        for name, e in errors.items():
+            if e.shape[0]:
+                p = calibration.part(name)
+                score.append(scores(e, p.sigma, p.index_set.mask)[0])
+                part.append(name)
+    score, part = np.asarray(score), np.asarray(part)
+    names = sorted(set(part))
+    rng = np.random.default_rng(seed)
+    rates = np.empty(n_resplits)
+    for k in range(n_resplits):
+        order = rng.permutation(score.size)
+        cal, test = order[:n_cal], order[n_cal:]
+        if calibration.quantile == "joint":
+            q = {name: q_hat(score[cal], calibration.delta) for name in names}
+        else:
+            q = {name: q_hat(score[cal][part[cal] == name], calibration.delta) for name in names}
+        limit = np.array([q[name] for name in part[test]])
+        rates[k] = float(np.mean(score[test] <= limit))
+    return ResplitReport(rates, n_cal, score.size - n_cal, 1.0 - calibration.delta)

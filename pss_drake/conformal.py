@@ -119,10 +119,11 @@ CONFIDENT_STATES = ("secure", "grounded")
 CLASS_SEPARATOR = "@"
 QUANTILES = ("joint", "part")
 """One q_hat of all the parts' scores, or one per part (:class:`CalibrationSet`)."""
-SIGMA_POOLINGS = ("index", "row", "observation")
+SIGMA_POOLINGS = ("index", "row", "observation", "lead")
 """How sigma pools training errors (:func:`sigma_table`): per index entry (the paper), per
-row of the index set (object, or object and event class) over all its times, or per row and
-observation time over the future times."""
+row of the index set (object, or object and event class) over all its times, per row and
+observation time over the future times, or per row and future time (lead) over the
+observation times."""
 
 
 class CalibrationError(ValueError):
@@ -588,7 +589,11 @@ def sigma_table(
     without any finite training entry gets the largest of the other rows);
     ``"observation"`` the largest over the future times of the entry's row and observation
     time (an observation time without any gets the row's largest, a row without any the
-    largest of the other rows).
+    largest of the other rows); ``"lead"`` the largest over the observation times of the
+    entry's row and future time, made non-decreasing in the future time (a forecast further
+    ahead is never given a smaller margin; a future time without any gets the one before it,
+    one before the first with any the row's largest; a row without any the largest of the
+    other rows).
 
     ``train_errors`` (N_train, *index_shape) [m]. Non-finite entries (missing predictions) are
     left out. ``mask`` (:attr:`IndexSet.mask`) marks the (t_k, s) in the set; an entry outside
@@ -620,7 +625,7 @@ def sigma_table(
             f"{n_bad} index entries have no finite training error (every training trajectory "
             "missed them); add training trajectories or shrink the index set"
         )
-    if pooling in ("row", "observation"):
+    if pooling in ("row", "observation", "lead"):
         inside_row = inside if inside is not None else np.ones(errors.shape[1:], dtype=bool)
         rows = np.where(finite & inside_row[None], errors, -np.inf)
         largest = rows.reshape(errors.shape[0], errors.shape[1], -1).max(axis=(0, 2))
@@ -639,12 +644,21 @@ def sigma_table(
             ]
         )
         shape = (errors.shape[1],) + (1,) * (errors.ndim - 2)
+        if pooling in ("observation", "lead") and errors.ndim != 4:
+            raise CalibrationError(
+                f"{pooling} pooling needs (N, object, observation, future) errors, got"
+                f" {errors.shape}"
+            )
+        if pooling == "lead":
+            # Per row and future time, then a running maximum along the future times; a
+            # future time without any (before the first with one): the row's largest.
+            per_lead = np.maximum.accumulate(rows.max(axis=(0, 2)), axis=1)
+            per_lead = np.where(np.isfinite(per_lead), per_lead, largest[:, None])
+            per_lead = np.maximum.accumulate(per_lead, axis=1)
+            return np.broadcast_to(
+                np.maximum(per_lead, SIGMA_FLOOR)[:, None, :], errors.shape[1:]
+            ).copy()
         if pooling == "observation":
-            if errors.ndim != 4:
-                raise CalibrationError(
-                    "observation pooling needs (N, object, observation, future) errors, got"
-                    f" {errors.shape}"
-                )
             # Per row and observation time; an observation time without any: the row's.
             per_obs = rows.max(axis=(0, 3))
             per_obs = np.where(np.isfinite(per_obs), per_obs, largest[:, None])

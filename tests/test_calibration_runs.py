@@ -217,6 +217,7 @@ def test_calibrate_command_end_to_end(tmp_path, capsys):
         class_split=False,
         sigma="index",
         quantile="part",
+        resplits=0,
         json=True,
     )
     assert calibrate_cli.main(args) == 0
@@ -290,3 +291,50 @@ def test_calibrate_command_end_to_end(tmp_path, capsys):
         np.savez_compressed(old, errors=f["errors"], meta=json.dumps(meta))
     with pytest.raises(ValueError, match="format 1"):
         load_trajectory(old)
+
+
+def test_resplit_coverage_is_the_rank_bound_on_average(tmp_path, capsys):
+    # Exchangeable synthetic trajectories: over random re-splits of a fixed pool, a held-out
+    # score is within q_hat with probability k / (n + 1) exactly (k = ceil((n+1)(1-delta))).
+    from pss_drake.diagrams.calibration import (
+        calibration_from_runs,
+        resplit_coverage,
+        save_trajectory,
+    )
+
+    rng = np.random.default_rng(3)
+    scenarios = ("ceiling", "stack", "dominoes")
+    for i in range(150):
+        scenario = scenarios[i % 3]
+        shape = scenario_index_set(scenario).shape
+        errors = rng.gamma(2.0, 0.2, size=shape)
+        classes = np.zeros(shape[:2], dtype=np.int8)
+        meta = {"index": i, "scenario": scenario, "latencies": [0.01], "invalid": 0}
+        save_trajectory(tmp_path, errors, meta, classes)
+    cal = calibration_from_runs(tmp_path, n_train=30, n_cal=60)
+    report = resplit_coverage(tmp_path, cal, range(30, 150), n_resplits=400, seed=1)
+    assert report.rates.shape == (400,) and report.n_cal == 60 and report.n_test == 60
+    assert np.all((report.rates >= 0.0) & (report.rates <= 1.0))
+    assert abs(report.mean - 58 / 61) < 0.01
+    lo, hi = report.quantiles()
+    assert lo < report.mean < hi and 0.0 < report.below_target < 1.0
+    # Per-part q_hat: 20 scores each give rank ceil(21 * 0.95) = 20, i.e. 20 / 21 on average.
+    part = calibration_from_runs(tmp_path, n_train=30, n_cal=60, quantile="part")
+    by_part = resplit_coverage(tmp_path, part, range(30, 150), n_resplits=400, seed=1)
+    assert by_part.mean > report.mean
+    with pytest.raises(ValueError, match="re-split"):
+        resplit_coverage(tmp_path, cal, range(30, 60))
+    # The command: the fixed split's coverage, then the re-splits' spread.
+    from pss_drake.diagrams import calibrate_cli
+
+    parser = argparse.ArgumentParser()
+    calibrate_cli.add_arguments(parser)
+    argv = ["--dir", str(tmp_path), "--n-train", "30", "--n-cal", "60", "--n-test", "60"]
+    args = parser.parse_args([*argv, "--coverage", "--resplits", "50", "--json"])
+    assert calibrate_cli.main(args) == 0
+    figures = json.loads(capsys.readouterr().out)
+    spread = figures["resplit_coverage"]
+    assert spread["resplits"] == 50 and spread["n_cal"] == 60 and spread["n_test"] == 60
+    assert spread["p05"] <= spread["mean"] <= spread["p95"]
+    with pytest.raises(SystemExit, match="--coverage"):
+        calibrate_cli.main(parser.parse_args([*argv, "--resplits", "5"]))

@@ -832,7 +832,7 @@ def test_row_pooled_sigma_is_each_rows_largest_training_error():
         sigma_table(np.full((2, 1, 1, 1), np.nan), np.ones((1, 1), bool), pooling="row")
 
 
-@pytest.mark.parametrize("pooling", ["row", "index", "observation"])
+@pytest.mark.parametrize("pooling", ["row", "index", "observation", "lead"])
 def test_an_empty_row_takes_the_sigma_of_its_class(pooling):
     # Rows a@still, a@grounded, b@still, b@grounded; no training answer filed b as grounded.
     train = np.ones((4, 4, 3, 5))
@@ -877,3 +877,29 @@ def test_observation_pooled_sigma_is_the_largest_over_each_rows_future_times():
     assert np.all(sigma <= row + 1e-12)
     with pytest.raises(CalibrationError, match="observation pooling"):
         sigma_table(np.ones((2, 3, 4)), pooling="observation")
+
+
+def test_lead_pooled_sigma_is_the_running_largest_over_each_rows_observation_times():
+    rng = np.random.default_rng(7)
+    train = rng.uniform(0.0, 1.0, size=(6, 3, 4, 5))
+    train[:, 0, :, 3] = 0.01  # a smaller error further ahead: never a smaller margin
+    train[:, 1, :, 0] = np.nan  # a future time without entries in row 1
+    train[:, 2] = np.nan  # a row no training trajectory has an entry of
+    mask = np.ones((4, 5), dtype=bool)
+    mask[3, 4] = False
+    train[0, 0, 3, 4] = 50.0  # outside the set: ignored
+    sigma = sigma_table(train, mask, pooling="lead")
+    row = sigma_table(train, mask, pooling="row")
+    for j in range(2):
+        entries = np.where(np.isfinite(train[:, j]) & mask[None], train[:, j], -np.inf)
+        per_lead = np.maximum.accumulate(entries.max(axis=(0, 1)))
+        per_lead = np.where(np.isfinite(per_lead), per_lead, row[j, 0, 0])
+        per_lead = np.maximum.accumulate(per_lead)
+        for o in range(4):
+            np.testing.assert_allclose(sigma[j, o], np.maximum(per_lead, SIGMA_FLOOR))
+    assert np.all(np.diff(sigma, axis=2) >= 0.0)
+    np.testing.assert_allclose(sigma[1, :, 0], row[1, 0, 0])  # the row's largest
+    np.testing.assert_allclose(sigma[2], row[2])  # the other rows' largest
+    assert np.all(sigma <= row + 1e-12)
+    with pytest.raises(CalibrationError, match="lead pooling"):
+        sigma_table(np.ones((2, 3, 4)), pooling="lead")
