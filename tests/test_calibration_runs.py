@@ -275,14 +275,14 @@ def test_calibrate_command_end_to_end(tmp_path, capsys):
         meta = {**json.loads(str(f["meta"])), "format": 6}
         np.savez_compressed(path, errors=f["errors"], classes=read, meta=json.dumps(meta))
     np.testing.assert_array_equal(load_trajectory(path)[1], read)
-    # ... but a stack or dominoes file older than format 7 is refused: some of its answers
-    # would now be lost.
+    # ... but a stack or dominoes file of an earlier format is refused: some of its answers
+    # would now be lost, away, or where a falling box lands.
     route = trajectory_path(args.dir, 1)
     with np.load(route) as f:
-        meta = {**json.loads(str(f["meta"])), "format": 6}
+        meta = {**json.loads(str(f["meta"])), "format": 8}
         assert meta["scenario"] != "ceiling"
         np.savez_compressed(route, errors=f["errors"], classes=f["classes"], meta=json.dumps(meta))
-    with pytest.raises(ValueError, match="format 6"):
+    with pytest.raises(ValueError, match="format 8"):
         load_trajectory(route)
     # A trajectory file of the earlier format (no event classes) is refused, not misread.
     old = trajectory_path(args.dir, 2)

@@ -17,6 +17,7 @@ from pss_drake.predictors.world_model import (
     WorldModelPredictor,
     _ages,
     _lagged_start,
+    _landing,
     _poses,
     load_prior,
 )
@@ -377,6 +378,81 @@ def test_a_box_last_seen_falling_long_ago_has_come_to_rest():
     recent = WorldModelPredictor().predict(_lost_falling_box(t_k=1.3))
     assert recent.event("block").attachment_state == "uncertain"
     assert np.linalg.norm(recent.event("block").displacements[-1, 1:3]) > 0.05
+
+
+def _toppling_slab():
+    """Two dominoes toppling onto the floor and the ball that struck them, their tracks at
+    ``t_k`` = 4 s replayed from a calibration trajectory: the second slab last seen 0.1 s
+    before, 0.25 m up, its centroid swinging down and sideways at 2.8 m/s."""
+    slab = {"shape": "box", "size": (0.24, 0.1, 1.071), "mass": 14.14}
+    quat = {"placed_quat": (1.0, 0.0, 0.0, 0.0)}
+    slab0 = SceneObject("slab0", "slab0", 0.55, placed=(1.383, 1.312, 0.54), **slab, **quat)
+    slab1 = SceneObject("slab", "slab", 0.55, placed=(1.383, 0.633, 0.54), **slab, **quat)
+    ball = SceneObject(
+        "ball", "ball", 0.13, shape="sphere", size=(0.127,), placed=(1.383, 4.23, 0.127),
+        mass=25.8, **quat,
+    )  # fmt: skip
+    tracks = [
+        make_track(
+            "slab",
+            [3.3, 3.35, 3.8, 3.9],
+            [
+                [1.385, 0.635, 0.534], [1.385, 0.62, 0.536],
+                [1.39, 0.315, 0.529], [1.365, 0.036, 0.252],
+            ],
+            [0.174, 0.434, 0.138],
+            [-0.247, -2.792, -2.770],
+        ),
+        make_track(
+            "slab0",
+            [3.6, 3.7, 3.75, 3.9],
+            [
+                [1.363, 1.042, 0.678], [1.351, 0.946, 0.617],
+                [1.345, 0.882, 0.572], [1.379, 0.726, 0.237],
+            ],
+            [0.077, 0.017, 0.094],
+            [0.059, -1.06, -1.509],
+        ),
+        make_track(
+            "ball",
+            [2.75, 2.8, 2.85, 2.9],
+            [
+                [1.384, 1.47, 0.127], [1.384, 1.472, 0.127],
+                [1.384, 1.475, 0.127], [1.384, 1.478, 0.127],
+            ],
+            [0.073, 0.129, 0.2],
+            [0.0, -0.37, 0.0],
+        ),
+    ]  # fmt: skip
+    return request(4.0, "dominoes", tracks, [slab0, slab1, ball])
+
+
+def test_a_box_seen_falling_comes_to_rest_where_it_lands():
+    # Restarted with its toppling velocity it slid 1.25 m in the rollouts; it came to rest
+    # 0.02 m on.
+    answer = WorldModelPredictor().predict(_toppling_slab())
+    assert answer.valid, answer.reason
+    event = answer.event("slab")
+    assert np.linalg.norm(event.displacements[:, 1:3], axis=1).max() < 0.05
+    assert event.attachment_state == "uncertain"  # where it came to rest is assumed
+    sliding = WorldModelPredictor(
+        config=WorldModelConfig(rollout=RolloutConfig(landing=False))
+    ).predict(_toppling_slab())
+    assert np.linalg.norm(sliding.event("slab").displacements[-1, 1:3]) > 0.5
+    # The landing point: carried on at its planar velocity until its centre is 0.05 m up.
+    req = _toppling_slab()
+    latest = np.array([[1.365, 0.036, 0.252]])
+    v = np.array([[-0.247, -2.792, -2.770]])
+    slab = req.inventory[1:2]
+    landing, where = _landing(slab, latest, v, np.zeros(1, bool), RolloutConfig())
+    fall = (-2.77 + np.sqrt(2.77**2 + 2 * 9.81 * 0.202)) / 9.81
+    assert landing[0]
+    np.testing.assert_allclose(where[0, :2], latest[0, :2] + v[0, :2] * fall, atol=2e-3)
+    # Not a sphere (it rolls on), nor a box falling slower than land_speed.
+    ball = SceneObject("ball", "ball", 0.1, shape="sphere", size=(0.1,))
+    slow = np.array([[-0.247, -2.792, -0.3]])
+    assert not _landing([ball], latest, v, np.zeros(1, bool), RolloutConfig())[0][0]
+    assert not _landing(slab, latest, slow, np.zeros(1, bool), RolloutConfig())[0][0]
 
 
 def test_a_dropped_box_lies_on_its_largest_face_on_the_support_below():

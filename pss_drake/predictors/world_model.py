@@ -52,7 +52,8 @@ slab: :attr:`RolloutConfig.grounded_height`), any other ``uncertain``. A box las
 moving more than ``motion.carry_on`` s before ``t_k`` is *lost*: its velocity is long past,
 so it is taken to have come to rest where the carry-on left it (which stops where a falling
 box lands: :attr:`~pss_drake.motion.MotionConfig.land_speed`), dropped onto the support
-below, and answered ``uncertain`` (:attr:`RolloutConfig.lost`; a sphere rolls on). It is
+below, and answered ``uncertain`` (:attr:`RolloutConfig.lost`; a sphere rolls on); so is a
+box seen falling at ``t_k``, where it lands (:attr:`RolloutConfig.landing`). It is
 rolled out to ``t_k`` + 2.5 s from the tracked velocities (a sphere on the floor rolls
 without slipping) under ``n_hypotheses`` sampled hypotheses (per-object mass factors, one
 friction coefficient, per-object speed and heading perturbations; the generator is seeded
@@ -92,7 +93,13 @@ from pss_drake.events import (
     ObjectTrack,
     parse_prediction,
 )
-from pss_drake.motion import MotionConfig, reference_centre, resting_height, sample_age
+from pss_drake.motion import (
+    MotionConfig,
+    landing_time,
+    reference_centre,
+    resting_height,
+    sample_age,
+)
 from pss_drake.predictors.base import PredictionRequest
 from pss_drake.scenarios.base import SceneObject
 
@@ -290,6 +297,16 @@ class RolloutConfig:
     to 7 s). A sphere keeps its velocity (it rolls on): taken at rest, the stack's ball lost
     from view on its way in was answered resting short of the stack it struck (training
     errors of the standing target's still answers rose from 0.07 to 1.9 m)."""
+    landing: bool = True
+    """A box seen falling at ``t_k`` (tracked downward faster than ``motion.land_speed``, and
+    not lost) is taken to come to rest where it lands: carried on at its planar velocity
+    until its centre would reach its lowest resting height under gravity
+    (:func:`~pss_drake.motion.landing_time`), dropped onto the support below there, lying on
+    its largest face, and answered ``uncertain``. Its velocity is that of a topple or a fall
+    (a slab's centroid swinging about its bottom edge), which the landing ends; restarted
+    with it, a toppling slab seen at 2.8 m/s, 0.25 m up, slid 1.25 m in the rollouts where it
+    came to rest 0.02 m on (the largest training error of the dominoes' moving answers, 1.1 m;
+    the next was 0.71 m)."""
     grounded_height: float = 0.1
     """An object at rest on the floor whose centre is within this of its lowest resting
     height (a box on its largest face, or near it; a sphere on the floor) has nothing left
@@ -725,6 +742,28 @@ def _lost(
     return stale & boxes & ~_at_rest(velocities, cfg) & cfg.lost
 
 
+def _landing(
+    inventory: Sequence[SceneObject],
+    latest: np.ndarray,
+    velocities: np.ndarray,
+    lost: np.ndarray,
+    cfg: RolloutConfig,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Which objects (n,) bool are boxes seen falling (not ``lost``) that are taken to rest
+    where they land (:attr:`RolloutConfig.landing`), and where that is (n, 3): the latest
+    sample carried on at its planar velocity until it lands (others: ``latest``)."""
+    where = np.array(latest, dtype=float)
+    speed = cfg.motion.land_speed
+    boxes = np.array([o.shape == "box" for o in inventory])
+    if not cfg.landing or speed is None:
+        return np.zeros(len(inventory), bool), where
+    falling = boxes & (velocities[:, 2] < -speed) & ~np.asarray(lost, bool)
+    for i in np.flatnonzero(falling):
+        fall = landing_time(float(latest[i, 2]), float(velocities[i, 2]), inventory[i], cfg.motion)
+        where[i, :2] += velocities[i, :2] * (fall if np.isfinite(fall) else 0.0)
+    return falling, where
+
+
 def _grounded(
     inventory: Sequence[SceneObject], centres: np.ndarray, half: np.ndarray, cfg: RolloutConfig
 ) -> np.ndarray:
@@ -782,10 +821,14 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
     )
     ages = _ages(request)
     lost = _lost(inventory, ages, velocities, cfg)
-    velocities[lost] = 0.0  # come to rest where the carry-on left it
     latest = np.array([centre for _, centre in observed], dtype=float)
+    landing, landed = _landing(inventory, latest, velocities, lost, cfg)
+    # Come to rest where the carry-on left it, or where the fall ends.
+    velocities[lost | landing] = 0.0
     start, lag = _lagged_start(ages, seen, latest, velocities, cfg)
-    centres, quats, half, unmoved = _poses(inventory, start, velocities, cfg, dropped=lost)
+    start[landing, :2] = landed[landing, :2]
+    dropped = lost | landing
+    centres, quats, half, unmoved = _poses(inventory, start, velocities, cfg, dropped=dropped)
     grounded = _grounded(inventory, centres, half, cfg)
     # Answers are displacements from where the forecast starts each object (the tracked
     # centre), but from the placed centre for one rebuilt there (its centroid's bias is no
@@ -842,7 +885,7 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
     if not np.all(np.isfinite(mean)):
         raise PredictionFailure("the rollout diverged (non-finite positions)")
     dt = np.asarray(DISPLACEMENT_DT)
-    states = np.where(woken | lost, "uncertain", np.where(grounded, "grounded", "secure"))
+    states = np.where(woken | dropped, "uncertain", np.where(grounded, "grounded", "secure"))
     return [
         {
             "id": obj.object_id,
