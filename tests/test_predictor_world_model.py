@@ -453,6 +453,8 @@ def test_a_box_seen_falling_comes_to_rest_where_it_lands():
     slow = np.array([[-0.247, -2.792, -0.3]])
     assert not _landing([ball], latest, v, np.zeros(1, bool), RolloutConfig())[0][0]
     assert not _landing(slab, latest, slow, np.zeros(1, bool), RolloutConfig())[0][0]
+    unsized = SceneObject("box", "box", 0.3, shape="box", size=(0.3,))
+    assert not _landing([unsized], latest, v, np.zeros(1, bool), RolloutConfig())[0][0]
 
 
 def test_a_dropped_box_lies_on_its_largest_face_on_the_support_below():

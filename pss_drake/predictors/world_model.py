@@ -751,16 +751,20 @@ def _landing(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Which objects (n,) bool are boxes seen falling (not ``lost``) that are taken to rest
     where they land (:attr:`RolloutConfig.landing`), and where that is (n, 3): the latest
-    sample carried on at its planar velocity until it lands (others: ``latest``)."""
+    sample carried on at its planar velocity until it lands (others: ``latest``). A box
+    without known extents has no landing height and is rolled out as it is."""
     where = np.array(latest, dtype=float)
     speed = cfg.motion.land_speed
-    boxes = np.array([o.shape == "box" for o in inventory])
     if not cfg.landing or speed is None:
         return np.zeros(len(inventory), bool), where
-    falling = boxes & (velocities[:, 2] < -speed) & ~np.asarray(lost, bool)
-    for i in np.flatnonzero(falling):
-        fall = landing_time(float(latest[i, 2]), float(velocities[i, 2]), inventory[i], cfg.motion)
-        where[i, :2] += velocities[i, :2] * (fall if np.isfinite(fall) else 0.0)
+    fall = np.array(
+        [
+            landing_time(float(c[2]), float(v[2]), o, cfg.motion) if o.shape == "box" else np.inf
+            for o, c, v in zip(inventory, latest, velocities, strict=True)
+        ]
+    )
+    falling = np.isfinite(fall) & (velocities[:, 2] < -speed) & ~np.asarray(lost, bool)
+    where[falling, :2] += velocities[falling, :2] * fall[falling, None]
     return falling, where
 
 
