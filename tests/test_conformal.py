@@ -857,15 +857,22 @@ def test_an_empty_row_takes_the_sigma_of_its_class(pooling):
     assert row_groups(IndexSet(("a", "b"), (1.0,), (0.5,))) is None
 
 
-def test_observation_pooled_sigma_is_the_largest_over_each_rows_future_times():
-    rng = np.random.default_rng(6)
-    train = rng.uniform(0.0, 1.0, size=(6, 3, 4, 5))
-    train[2, 0, 1, 1] = np.inf  # a missing prediction is no training error
-    train[:, 1, 2] = np.nan  # an observation time without entries in row 1
-    train[:, 2] = np.nan  # a row no training trajectory has an entry of
+def _pooling_case(seed):
+    """Training errors (6 trajectories, 3 rows, 4 observation times, 5 future times) with a
+    row no training trajectory has an entry of (row 2), an entry outside the set (50 m) and
+    the mask that leaves it out."""
+    train = np.random.default_rng(seed).uniform(0.0, 1.0, size=(6, 3, 4, 5))
+    train[:, 2] = np.nan
     mask = np.ones((4, 5), dtype=bool)
     mask[3, 4] = False
-    train[0, 0, 3, 4] = 50.0  # outside the set: ignored
+    train[0, 0, 3, 4] = 50.0
+    return train, mask
+
+
+def test_observation_pooled_sigma_is_the_largest_over_each_rows_future_times():
+    train, mask = _pooling_case(6)
+    train[2, 0, 1, 1] = np.inf  # a missing prediction is no training error
+    train[:, 1, 2] = np.nan  # an observation time without entries in row 1
     sigma = sigma_table(train, mask, pooling="observation")
     row = sigma_table(train, mask, pooling="row")
     for j, o in np.ndindex(2, 4):
@@ -880,14 +887,9 @@ def test_observation_pooled_sigma_is_the_largest_over_each_rows_future_times():
 
 
 def test_lead_pooled_sigma_is_the_running_largest_over_each_rows_observation_times():
-    rng = np.random.default_rng(7)
-    train = rng.uniform(0.0, 1.0, size=(6, 3, 4, 5))
+    train, mask = _pooling_case(7)
     train[:, 0, :, 3] = 0.01  # a smaller error further ahead: never a smaller margin
     train[:, 1, :, 0] = np.nan  # a future time without entries in row 1
-    train[:, 2] = np.nan  # a row no training trajectory has an entry of
-    mask = np.ones((4, 5), dtype=bool)
-    mask[3, 4] = False
-    train[0, 0, 3, 4] = 50.0  # outside the set: ignored
     sigma = sigma_table(train, mask, pooling="lead")
     row = sigma_table(train, mask, pooling="row")
     for j in range(2):
