@@ -34,7 +34,11 @@ N_TRAIN = 180
 """Training trajectories (sigma) by default: 60 per scenario. With 30, rows that no training
 trajectory showed an error in (a standing top box, the stack's target) kept the 5 cm floor,
 and the calibration scores' tail on the stack gave q_hat 1.54 and 283/300 held-out coverage;
-60 give q_hat 1.31 and 290/300 on the same trajectories (chosen after seeing both)."""
+60 give q_hat 1.31 and 290/300 on the same trajectories (chosen after seeing both). 130
+per scenario (all that N_cal and 300 held out leave of 1690) with a q_hat per scenario
+covered 290/300 (a re-split mean of 95.2 %) but put a 0.57 m outlier into the ceiling's still
+row, and the benchmark's goal rate fell from 59 % to 29 %: the largest error of a row grows
+with the rows' training set, so more is not better here."""
 N_TEST = 300
 """Held-out trajectories for ``--coverage`` by default."""
 
