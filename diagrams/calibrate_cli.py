@@ -23,8 +23,9 @@ from pss_drake.conformal import (
 
 from .calibration import (
     calibration_from_runs,
+    coverage_of_held_out,
     generate,
-    held_out_coverage,
+    held_out_scores,
     load_trajectory,
     resplit_coverage,
     trajectory_path,
@@ -92,7 +93,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=0,
         metavar="K",
-        help="with --coverage: also shuffle the calibration and held-out trajectories K times"
+        help="with --coverage: also shuffle the calibration and held-out scores K times"
         " (sigma fixed), recalibrate q_hat on each shuffle's first N_cal and report the spread"
         " of the others' coverage",
     )
@@ -174,15 +175,14 @@ def main(args: argparse.Namespace) -> int:
         **_latency_figures(args.dir, range(n_fit) if args.calibration is None else indices),
     }
     if args.coverage:
-        report = held_out_coverage(args.dir, calibration, test)
+        held_out = held_out_scores(args.dir, calibration, test)
+        report = coverage_of_held_out(calibration, held_out)
         figures["coverage"] = {
             "overall": _coverage_dict(report.overall),
             **{k: _coverage_dict(v) for k, v in report.per_scenario.items()},
         }
         if args.resplits > 0:
-            resplit = resplit_coverage(
-                args.dir, calibration, range(args.n_train, n_fit + args.n_test), args.resplits
-            )
+            resplit = resplit_coverage(calibration, held_out, args.resplits)
             lo, hi = resplit.quantiles()
             figures["resplit_coverage"] = {
                 "resplits": args.resplits,

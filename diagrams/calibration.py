@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import json
 import traceback
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from functools import lru_cache
@@ -355,28 +355,45 @@ class CoverageReport:
     per_scenario: dict
 
 
+def held_out_scores(
+    directory: Path, calibration: CalibrationSet, indices: Iterable[int]
+) -> dict[str, np.ndarray]:
+    """The scores of held-out trajectories ``indices`` per scenario, each on its part's sigma
+    (scenarios without any left out)."""
+    split = {calibration.part(s).index_set.class_split for s in calibration.parts}
+    if len(split) != 1:
+        raise ValueError("a calibration set with both class-split and plain parts")
+    test, _ = _gather(directory, indices, split.pop())
+    out = {}
+    for s, errors in test.items():
+        if errors.shape[0]:
+            part = calibration.part(s)
+            out[s] = scores(errors, part.sigma, part.index_set.mask)
+    return out
+
+
+def coverage_of_held_out(
+    calibration: CalibrationSet, held_out: Mapping[str, np.ndarray], confidence=0.95
+) -> CoverageReport:
+    """Empirical joint coverage of held-out scores (:func:`held_out_scores`): a score within
+    its part's q_hat (the joint one for a joint calibration), per scenario and over all."""
+    per = {
+        s: coverage_of_scores(r, calibration.part(s).q_hat, confidence) for s, r in held_out.items()
+    }
+    overall = coverage_of_counts(
+        sum(c.covered for c in per.values()), sum(c.n for c in per.values()), confidence
+    )
+    return CoverageReport(overall, per)
+
+
 def held_out_coverage(
     directory: Path, calibration: CalibrationSet, indices: Iterable[int], confidence=0.95
 ) -> CoverageReport:
     """Empirical joint coverage of held-out trajectories ``indices`` (score ≤ its part's
     q_hat), per scenario and over all of them."""
-    split = {calibration.part(s).index_set.class_split for s in calibration.parts}
-    if len(split) != 1:
-        raise ValueError("a calibration set with both class-split and plain parts")
-    test, _ = _gather(directory, indices, split.pop())
-    per = {}
-    for s, errors in test.items():
-        if errors.shape[0] == 0:
-            continue
-        part = calibration.part(s)
-        # Each against its own part's q_hat (the joint one for a joint calibration).
-        per[s] = coverage_of_scores(
-            scores(errors, part.sigma, part.index_set.mask), part.q_hat, confidence
-        )
-    overall = coverage_of_counts(
-        sum(c.covered for c in per.values()), sum(c.n for c in per.values()), confidence
+    return coverage_of_held_out(
+        calibration, held_out_scores(directory, calibration, indices), confidence
     )
-    return CoverageReport(overall, per)
 
 
 @dataclass(frozen=True)
@@ -404,36 +421,28 @@ class ResplitReport:
 
 
 def resplit_coverage(
-    directory: Path,
     calibration: CalibrationSet,
-    indices: Iterable[int],
+    held_out: Mapping[str, np.ndarray],
     n_resplits: int = 1000,
     seed: int = 0,
 ) -> ResplitReport:
     """Split conformal's coverage is a statement about the draw of the calibration set:
-    one fixed held-out split is one sample of it. This shuffles the trajectories ``indices``
-    (the calibration and held-out ones; the training ones, and so sigma, stay fixed)
-    ``n_resplits`` times, takes the first ``calibration.n_cal`` of each shuffle as the
-    calibration set (q_hat joint or per part, as ``calibration`` does, same delta) and
-    reports the joint coverage of the others."""
-    indices = list(indices)
+    one fixed held-out split is one sample of it. This pools the calibration's own scores
+    with the ``held_out`` ones (:func:`held_out_scores`; sigma, from the training
+    trajectories, stays fixed), shuffles the pool ``n_resplits`` times, takes the first
+    ``calibration.n_cal`` of each shuffle as the calibration set (q_hat joint or per part, as
+    ``calibration`` does, same delta) and reports the joint coverage of the others."""
+    names = sorted(set(calibration.scores) | set(held_out))
+    pools = [
+        (np.asarray(source.get(name, ()), dtype=float), name)
+        for source in (calibration.scores, held_out)
+        for name in names
+    ]
+    score = np.concatenate([r for r, _ in pools])
+    part = np.concatenate([np.full(r.size, n) for r, n in pools])
     n_cal = calibration.n_cal
-    if not 0 < n_cal < len(indices):
-        raise ValueError(f"{len(indices)} trajectories cannot be re-split into {n_cal} + rest")
-    split = {calibration.part(s).index_set.class_split for s in calibration.parts}
-    if len(split) != 1:
-        raise ValueError("a calibration set with both class-split and plain parts")
-    class_split = split.pop()
-    score, part = [], []
-    for i in indices:
-        errors, _ = _gather(directory, [i], class_split)
-        for name, e in errors.items():
-            if e.shape[0]:
-                p = calibration.part(name)
-                score.append(scores(e, p.sigma, p.index_set.mask)[0])
-                part.append(name)
-    score, part = np.asarray(score), np.asarray(part)
-    names = sorted(set(part))
+    if not 0 < n_cal < score.size:
+        raise ValueError(f"{score.size} scores cannot be re-split into {n_cal} + rest")
     rng = np.random.default_rng(seed)
     rates = np.empty(n_resplits)
     for k in range(n_resplits):

@@ -298,6 +298,7 @@ def test_resplit_coverage_is_the_rank_bound_on_average(tmp_path, capsys):
     # score is within q_hat with probability k / (n + 1) exactly (k = ceil((n+1)(1-delta))).
     from pss_drake.diagrams.calibration import (
         calibration_from_runs,
+        held_out_scores,
         resplit_coverage,
         save_trajectory,
     )
@@ -312,7 +313,8 @@ def test_resplit_coverage_is_the_rank_bound_on_average(tmp_path, capsys):
         meta = {"index": i, "scenario": scenario, "latencies": [0.01], "invalid": 0}
         save_trajectory(tmp_path, errors, meta, classes)
     cal = calibration_from_runs(tmp_path, n_train=30, n_cal=60)
-    report = resplit_coverage(tmp_path, cal, range(30, 150), n_resplits=400, seed=1)
+    held_out = held_out_scores(tmp_path, cal, range(90, 150))
+    report = resplit_coverage(cal, held_out, n_resplits=400, seed=1)
     assert report.rates.shape == (400,) and report.n_cal == 60 and report.n_test == 60
     assert np.all((report.rates >= 0.0) & (report.rates <= 1.0))
     assert abs(report.mean - 58 / 61) < 0.01
@@ -320,10 +322,12 @@ def test_resplit_coverage_is_the_rank_bound_on_average(tmp_path, capsys):
     assert lo < report.mean < hi and 0.0 < report.below_target < 1.0
     # Per-part q_hat: 20 scores each give rank ceil(21 * 0.95) = 20, i.e. 20 / 21 on average.
     part = calibration_from_runs(tmp_path, n_train=30, n_cal=60, quantile="part")
-    by_part = resplit_coverage(tmp_path, part, range(30, 150), n_resplits=400, seed=1)
+    by_part = resplit_coverage(
+        part, held_out_scores(tmp_path, part, range(90, 150)), n_resplits=400, seed=1
+    )
     assert by_part.mean > report.mean
     with pytest.raises(ValueError, match="re-split"):
-        resplit_coverage(tmp_path, cal, range(30, 60))
+        resplit_coverage(cal, held_out_scores(tmp_path, cal, range(150, 150)))
     # The command: the fixed split's coverage, then the re-splits' spread.
     from pss_drake.diagrams import calibrate_cli
 
