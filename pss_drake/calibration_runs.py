@@ -158,7 +158,7 @@ def workspace(case) -> Region:
     :data:`WORKSPACE_HALF_WIDTH` of the route line. Meant as where the robot can reach, an
     assumption about the closed loop that does not hold: each result row's
     ``max_route_offset`` measures it, and in the 2026-12-13 benchmark the robot's body left
-    this region in 67 % of the ``pss`` episodes (the waypoint planner's detours round a disk
+    this region in 76.7 % of the ``pss`` episodes (the waypoint planner's detours round a disk
     are as wide as the disk). Objects met out there are not covered by the guarantee."""
     return (
         float(case.start_x) - WORKSPACE_MARGIN,
