@@ -13,6 +13,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from pss_drake.calibration_runs import workspace
+from pss_drake.cbf import FilterConfig
 from pss_drake.conformal import Calibration, CalibrationSet, shipped_calibration
 from pss_drake.predictors.base import Predictor
 from pss_drake.predictors.oracle import OraclePredictor
@@ -22,7 +23,16 @@ from pss_drake.systems.conformal import ConformalOccupancy
 from pss_drake.systems.perception import ObjectTracker, PrivilegedTracks, RgbdCamera
 from pss_drake.systems.predictor import EventPredictor
 
-from .episode import Episode, PerceptionContext, build_episode
+from .episode import Episode, PerceptionContext, backup_horizon, build_episode
+
+
+def pss_filter_config(case: CaseSpec) -> FilterConfig:
+    """The Backup CBF settings of the PSS methods (and of the calibration runs, which drive
+    the ``pss_no_conformal`` chain): the paper's, with the scenario's backup horizon, and
+    violated rows held (:attr:`~pss_drake.cbf.FilterConfig.hold_violated`): a prediction update
+    that leaves the robot inside a disk does not pin it there once the disk has shrunk beside
+    it. The current-geometry baselines keep the paper's filter unchanged."""
+    return FilterConfig(backup_horizon=backup_horizon(case), hold_violated=True)
 
 
 def pss_perception(
@@ -101,6 +111,7 @@ def build_pss_oracle_episode(case: CaseSpec, *, pose_index: int = 0, meshcat=Non
         pose_index=pose_index,
         meshcat=meshcat,
         perception=pss_perception(oracle_predictor, privileged_tracks=True),
+        filter_config=pss_filter_config(case),
     )
 
 
@@ -118,6 +129,7 @@ def build_pss_no_conformal_episode(case: CaseSpec, *, pose_index: int = 0, meshc
         pose_index=pose_index,
         meshcat=meshcat,
         perception=pss_perception(world_model_predictor),
+        filter_config=pss_filter_config(case),
     )
 
 
@@ -142,4 +154,5 @@ def build_pss_episode(
         perception=pss_perception(
             world_model_predictor, calibration=calibration.part(case.scenario), latency=latency
         ),
+        filter_config=pss_filter_config(case),
     )

@@ -93,6 +93,18 @@ class FilterConfig:
     2.5 s routes); used by callers of :func:`~pss_drake.occupancy.constant_occupancy`."""
     min_lookahead: float = 1e-6
     """Nodes closer than this to the current time are dropped [s]: there ``A → 0``."""
+    hold_violated: bool = False
+    """Backup rows of a *still* disk (:attr:`OccupancyGrid.still`: one that neither moves nor
+    grows over the occupancy, debris predicted to lie where it is) that are already violated
+    (margin ``h < 0``) ask ``ḣ ≥ 0`` (no worse than the backup) instead of ``ḣ ≥ −α h`` (back
+    to safety at rate α|h|). The paper's filter (False) has no input that meets
+    ``ḣ ≥ −α h > 0`` at standstill (the brake's stopping point does not depend on the input
+    there), so a robot that a prediction update left inside the disk of a block that then
+    came to rest beside it braked and stood there to the horizon; held, it may step out,
+    sideways or back, but not deeper. Rows of moving disks, and rows with ``h ≥ 0``, are
+    unchanged: inside a disk that moves the robot still brakes. (Holding every violated row
+    was tried: the stack's robot then walked on inside the 6.6 m disk of the target knocked
+    off the stack, and the target rolled into it in 4 of 50 configurations.)"""
     hocbf: HocbfConfig = HocbfConfig()
     """Static obstacle / Plain CBF HOCBF gains (α₁ = k_b, α₂ = 3)."""
     qp: QpConfig = field(default_factory=QpConfig)
@@ -142,6 +154,11 @@ def constraint_grid(times: np.ndarray, t_k: float, spacing: float) -> np.ndarray
     return np.append(start + step * offsets, knots[-1])
 
 
+STILL_TOLERANCE = 0.02
+"""How far a disk's centre or radius may change over an occupancy and still count as still
+[m] (:func:`still_disks`)."""
+
+
 @dataclass(frozen=True, eq=False)
 class OccupancyGrid:
     """An occupancy interpolated onto its constraint grid.
@@ -149,11 +166,15 @@ class OccupancyGrid:
     - ``tau``: (n_tau,) absolute nodes [s]; ``tau[-1]`` is the terminal time ``t_f``.
     - ``centers``: (n_obj, n_tau, 2) disk centres at the nodes [m].
     - ``radii``: (n_obj, n_tau) occupancy radii plus ``r_R + ε`` [m] (the full clearance).
+    - ``still``: (n_obj,) bool, the object's disk neither moves nor changes its radius by more
+      than :data:`STILL_TOLERANCE` over all the occupancy's nodes (and is on the plane at
+      each); None: not computed (none is still).
     """
 
     tau: np.ndarray
     centers: np.ndarray
     radii: np.ndarray
+    still: np.ndarray | None = None
 
     @property
     def n_objects(self) -> int:
@@ -168,7 +189,19 @@ def occupancy_grid(occupancy: Occupancy, config: FilterConfig) -> OccupancyGrid:
         )
     tau = constraint_grid(occupancy.times, occupancy.t_k, config.grid_spacing)
     centers, radii = interpolate(occupancy, tau)
-    return OccupancyGrid(tau, centers, radii + config.clearance)
+    return OccupancyGrid(tau, centers, radii + config.clearance, still_disks(occupancy))
+
+
+def still_disks(occupancy: Occupancy) -> np.ndarray:
+    """Which objects' disks (n_obj,) bool stay put over all of ``occupancy``'s nodes: radius
+    positive at every node (never parked above the robot) and centre and radius within
+    :data:`STILL_TOLERANCE` of the first node's."""
+    c, r = np.asarray(occupancy.centers, float), np.asarray(occupancy.radii, float)
+    if r.size == 0:
+        return np.zeros(occupancy.n_objects, dtype=bool)
+    moved = np.max(np.linalg.norm(c - c[:, :1], axis=-1), axis=1)
+    grew = np.max(np.abs(r - r[:, :1]), axis=1)
+    return (np.min(r, axis=1) > 0.0) & (moved <= STILL_TOLERANCE) & (grew <= STILL_TOLERANCE)
 
 
 def first_node(grid: OccupancyGrid, t: float, config: FilterConfig) -> int:
@@ -296,8 +329,15 @@ def backup_rows(
     A[n_occ + 1 :] = rollout.terminal_rows(term.dsep_dp, term.dsep_dv)
     h[n_occ] = term.h_speed
     h[n_occ + 1 :] = term.h_separation
-    alpha_h = h * config.alpha_S
-    alpha_h[:n_occ] = h[:n_occ] * config.alpha_C
+    held = h.copy()
+    if config.hold_violated and grid.still is not None and grid.still.any():
+        still = np.asarray(grid.still, dtype=bool)
+        occ = held[:n_occ].reshape(n_obj, n_s)
+        occ[still] = np.maximum(occ[still], 0.0)
+        sep = held[n_occ + 1 :]
+        sep[still] = np.maximum(sep[still], 0.0)
+    alpha_h = held * config.alpha_S
+    alpha_h[:n_occ] = held[:n_occ] * config.alpha_C
     b = A @ u_backup - alpha_h
     kind = np.full(n, ROW_TERMINAL_SEPARATION, dtype=np.int8)
     kind[:n_occ] = ROW_OCCUPANCY
