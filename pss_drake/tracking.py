@@ -35,7 +35,7 @@ and a projected area that no longer measures the object), yet a centroid that li
 body. Such a detection moves a track only when it lies beyond the object's circumradius
 (:attr:`Detections.reach`) from the latest sample, i.e. when the object has surely moved.
 Within it, the view still says that the object is about where it was: the track gets a
-sample repeating its latest one at the frame's time (:func:`_partial_view_only`), so its
+sample repeating its latest one at the frame's time (:func:`_partial_view_within_reach`), so its
 velocity fit decays to the view's evidence (no motion beyond the circumradius) and its age
 stays that of the view. Without the first rule, the last biased view of a block passed at
 1 m, or of a panel lying at the bottom of the image, stayed the object's belief for the rest
@@ -288,7 +288,7 @@ def _partial_on_track(old: ObjectTrack, detections: Detections, i: int) -> bool:
     return detections.partial is not None and bool(detections.partial[i]) and old.times.size > 0
 
 
-def _partial_view_only(old: ObjectTrack, detections: Detections, i: int) -> bool:
+def _partial_view_within_reach(old: ObjectTrack, detections: Detections, i: int) -> bool:
     """Whether object ``i`` is seen only partially (:attr:`Detections.partial`: cut off by
     the image border, or from close by) within its :attr:`Detections.reach` of the track's
     latest sample. Such a centroid is biased by up to about that much, so it only tells that
@@ -334,7 +334,7 @@ def update_tracks(
     A seen object gets the sample ``(time, centroid)`` appended (a partial view's sample is
     :func:`_partial_sample`), samples older than ``history`` before it dropped, its extent
     replaced and its velocity refitted; one seen only partially and not moved
-    (:func:`_partial_view_only`) gets its latest sample again at the frame's time (its
+    (:func:`_partial_view_within_reach`) gets its latest sample again at the frame's time (its
     extent kept: a partial view's is a part's); an unseen one keeps everything but ``seen``
     (False). A frame not newer than ``tracks.t`` (or with a NaN time) changes nothing.
     """
@@ -362,7 +362,7 @@ def update_tracks(
                 )
             )
             continue
-        pinned = _partial_view_only(old, detections, i)
+        pinned = _partial_view_within_reach(old, detections, i)
         sample = old.centroids[-1] if pinned else _partial_sample(old, detections, i)
         times = np.append(old.times, t)
         centroids = np.vstack([old.centroids, sample])

@@ -16,6 +16,7 @@ from pss_drake.cbf import (
     h_C,
     h_S,
     occupancy_grid,
+    still_disks,
 )
 from pss_drake.dynamics import BackupConfig, DoubleIntegratorBrakeFlow, phi_b
 from pss_drake.occupancy import Occupancy, constant_occupancy
@@ -197,3 +198,87 @@ def test_no_rows_after_the_last_node():
     occ = constant_occupancy(np.array([[2.0, 0.0]]), np.array([0.2]), 0.0, 1.0)
     rows = backup_rows(np.zeros(4), 1.5, occupancy_grid(occ, CONFIG), FLOW, CONFIG)
     assert rows.h.size == 0 and rows.A.shape == (0, 2)
+
+
+def test_still_disks_are_those_that_neither_move_nor_grow():
+    times = np.linspace(0.1, 2.0, 20)
+    centers = np.zeros((4, times.size, 2))
+    radii = np.full((4, times.size), 0.5)
+    centers[1, :, 0] = np.linspace(0.0, 1.0, times.size)  # moves 1 m
+    radii[2] = np.linspace(0.5, 0.9, times.size)  # grows
+    radii[3, :5] = 0.0  # parked above the robot at first
+    occ = Occupancy(centers, radii, times, 0.0)
+    np.testing.assert_array_equal(still_disks(occ), [True, False, False, False])
+    assert occupancy_grid(occ, CONFIG).still.tolist() == [True, False, False, False]
+
+
+def _inside_still_and_moving():
+    """A robot at rest 0.3 m from the centre of a still disk (radius 0.4: inside it with its
+    clearance), and a disk far off that moves."""
+    times = np.linspace(0.1, 2.5, 25)
+    centers = np.zeros((2, times.size, 2))
+    centers[0] = [0.3, 0.0]
+    centers[1, :, 0] = np.linspace(5.0, 4.0, times.size)
+    centers[1, :, 1] = 3.0
+    radii = np.full((2, times.size), 0.4)
+    return Occupancy(centers, radii, times, 0.0), np.zeros(4)
+
+
+def test_held_rows_ask_only_no_worse_than_the_backup():
+    occ, x = _inside_still_and_moving()
+    held = FilterConfig(hold_violated=True)
+    paper_rows = backup_rows(x, 0.05, occupancy_grid(occ, CONFIG), FLOW, CONFIG)
+    held_rows = backup_rows(x, 0.05, occupancy_grid(occ, held), FLOW, held)
+    np.testing.assert_array_equal(held_rows.h, paper_rows.h)
+    n_s = held_rows.n_occupancy // 2
+    slack = held_rows.A @ held_rows.u_backup - held_rows.b  # = alpha * (held margin)
+    violated = held_rows.h < 0
+    still_rows = np.zeros(held_rows.h.size, dtype=bool)
+    still_rows[:n_s] = True  # the still disk's occupancy rows
+    still_rows[held_rows.n_occupancy + 1] = True  # and its terminal separation row
+    assert violated[still_rows].all()
+    np.testing.assert_allclose(slack[still_rows], 0.0, atol=1e-12)
+    # Every other row is the paper's.
+    others = ~still_rows
+    np.testing.assert_allclose(
+        slack[others], (paper_rows.A @ paper_rows.u_backup - paper_rows.b)[others]
+    )
+
+
+def test_a_robot_inside_a_still_disk_steps_out_but_never_deeper():
+    from pss_drake.filters import BackupCbfFilterCore, FilterStatus
+
+    occ, x0 = _inside_still_and_moving()
+    paper = BackupCbfFilterCore(CONFIG)
+    held = BackupCbfFilterCore(FilterConfig(hold_violated=True))
+    away, toward = np.array([-1.0, 0.0]), np.array([1.0, 0.0])
+    # The paper's filter has no feasible input at standstill inside the disk: it brakes.
+    result = paper.tick(x0, away, occ, 0.05)
+    assert result.status is FilterStatus.INFEASIBLE
+    np.testing.assert_allclose(result.u, result.u_backup)
+    # Held, the robot steps out when the nominal leads out ...
+    x, dt = x0.copy(), 0.02
+    for k in range(100):
+        r = held.tick(x, away, occ, 0.05 + k * dt)
+        assert r.status is FilterStatus.OK
+        x = _step(x, r.u, dt)
+    assert np.linalg.norm(x[:2] - [0.3, 0.0]) > 0.4 + CONFIG.clearance
+    # ... and never goes deeper when it leads in.
+    x = x0.copy()
+    for k in range(100):
+        r = held.tick(x, toward, occ, 0.05 + k * dt)
+        x = _step(x, r.u, dt)
+    assert np.linalg.norm(x[:2] - [0.3, 0.0]) >= 0.3 - 0.01
+
+
+def test_inside_a_moving_disk_a_held_filter_still_brakes():
+    from pss_drake.filters import BackupCbfFilterCore, FilterStatus
+
+    times = np.linspace(0.1, 2.5, 25)
+    centers = np.zeros((1, times.size, 2))
+    centers[0, :, 0] = np.linspace(0.3, -0.5, times.size)  # comes on
+    occ = Occupancy(centers, np.full((1, times.size), 0.4), times, 0.0)
+    held = BackupCbfFilterCore(FilterConfig(hold_violated=True))
+    result = held.tick(np.zeros(4), np.array([0.0, 1.0]), occ, 0.05)
+    assert result.status is FilterStatus.INFEASIBLE
+    np.testing.assert_allclose(result.u, result.u_backup)

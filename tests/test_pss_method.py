@@ -74,6 +74,24 @@ def test_pss_episode_adds_the_calibrated_margin():
     assert predictor.predictor.name == "world_model"
 
 
+def test_pss_methods_hold_violated_rows_and_the_baselines_do_not():
+    from pss_drake.cbf import FilterConfig
+    from pss_drake.diagrams.episode import backup_horizon
+    from pss_drake.diagrams.methods import build_method_episode
+    from pss_drake.diagrams.pss import build_pss_episode, pss_filter_config
+
+    case = case_by_id("stack_02")
+    assert pss_filter_config(case) == FilterConfig(
+        backup_horizon=backup_horizon(case), hold_violated=True
+    )
+    episodes = {
+        "pss": build_pss_episode(case, calibration=_calibration()),
+        **{m: build_method_episode(case, m) for m in ("pss_no_conformal", "backup_cbf")},
+    }
+    held = {m: e.safety_filter.core.config.hold_violated for m, e in episodes.items()}
+    assert held == {"pss": True, "pss_no_conformal": True, "backup_cbf": False}
+
+
 def test_pss_needs_a_calibration_of_the_case_scenario():
     from pss_drake.diagrams.pss import build_pss_episode
 
