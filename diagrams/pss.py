@@ -27,11 +27,14 @@ from .episode import Episode, PerceptionContext, backup_horizon, build_episode
 
 
 def pss_filter_config(case: CaseSpec) -> FilterConfig:
-    """The Backup CBF settings of the PSS methods (and of the calibration runs, which drive
-    the ``pss_no_conformal`` chain): the paper's, with the scenario's backup horizon, and
-    violated rows held (:attr:`~pss_drake.cbf.FilterConfig.hold_violated`): a prediction update
-    that leaves the robot inside a disk does not pin it there once the disk has shrunk beside
-    it. The current-geometry baselines keep the paper's filter unchanged."""
+    """The Backup CBF settings of the PSS methods (``pss``, ``pss_no_conformal``,
+    ``pss_oracle``): the paper's, with the scenario's backup horizon, and violated rows of
+    still disks held (:attr:`~pss_drake.cbf.FilterConfig.hold_violated`): a prediction update
+    that leaves the robot inside the disk of debris at rest does not pin it there to the
+    horizon. The current-geometry baselines keep the paper's filter, and so do the calibration
+    runs (:mod:`pss_drake.diagrams.calibration`): the shipped calibration's trajectories were
+    run with it, and the rule only changes what the robot does once it stands inside such a
+    disk, which the calibration trajectories' answers before that moment do not see."""
     return FilterConfig(backup_horizon=backup_horizon(case), hold_violated=True)
 
 

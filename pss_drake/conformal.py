@@ -378,28 +378,20 @@ def within_reach(xy: np.ndarray, reach: np.ndarray | float, region: Region) -> n
 
 
 def away_from(
-    forecasts: Sequence,
-    inventory: Sequence[SceneObject],
-    region: Region | None,
-    stale: Sequence[bool] | None = None,
+    forecasts: Sequence, inventory: Sequence[SceneObject], region: Region | None
 ) -> np.ndarray:
     """Which objects (n,) bool the forecasts (:func:`~pss_drake.motion.forecast`, one per
-    inventory object, first node at ``t_k``) keep out of ``region`` at every node: the disk
-    ``r_j + spread`` about the mean never reaches into it. None as ``region``: none.
-
-    ``stale`` (n,) bool: objects whose latest sample is older than :data:`LOST_AGE` at
-    ``t_k``; their first node is the latest sample's centre, where the object was, not where
-    it is, and is not judged. (The index set never scores that node; the stack's target,
-    last seen on the route as it rolled out of view behind the robot, was otherwise never
-    away, and its lost row's 5.7 m radius covered the robot to the horizon.)"""
+    inventory object) keep out of ``region`` at every node: the disk ``r_j + spread`` about
+    the mean never reaches into it. None as ``region``: none."""
     if region is None:
         return np.zeros(len(inventory), dtype=bool)
-    stale = np.zeros(len(inventory), dtype=bool) if stale is None else np.asarray(stale, bool)
-    away = []
-    for f, o, old in zip(forecasts, inventory, stale, strict=True):
-        reach = within_reach(f.mean_xy, o.radius + np.asarray(f.spread), region)
-        away.append(not np.any(reach[1:] if old else reach))
-    return np.array(away, dtype=bool)
+    return np.array(
+        [
+            not np.any(within_reach(f.mean_xy, o.radius + np.asarray(f.spread), region))
+            for f, o in zip(forecasts, inventory, strict=True)
+        ],
+        dtype=bool,
+    )
 
 
 def answer_class(
@@ -1233,8 +1225,7 @@ def answer_classes(
         if s is None:
             raise KeyError(f"an object of {ids} has no event")
         forecasts = forecast(prediction, tracks, inventory, config, future_times=s)
-    stale = [sample_age(tracks.get(j), float(prediction.t_k)) > LOST_AGE + 1e-9 for j in ids]
-    away = away_from(forecasts, inventory, region, stale)
+    away = away_from(forecasts, inventory, region)
     return [
         answer_class(prediction, tracks, j, away=bool(a)) for j, a in zip(ids, away, strict=True)
     ]

@@ -11,9 +11,9 @@ Each object's event becomes one or more *hypotheses* (3-D trajectories over futu
 - *released out of view*: an interval that starts now (``a = 0``) or a free fall, on a track
   whose latest sample is ``A`` s older than ``t_k``, also gets :attr:`MotionConfig.n_release`
   release times evenly spaced in ``[−A, 0)`` (:attr:`MotionConfig.past_releases`): nothing
-  seen since rules out that the object let go while out of view, and such a hypothesis is
-  already down, or on its way, at ``s = 0``. An answer that the object is about to fall is
-  then never one that it is still up.
+  seen since rules out that the object let go while out of view (or behind a cut-off,
+  unaccepted view), and such a hypothesis is already down, or on its way, at ``s = 0``. An
+  answer that the object is about to fall is then never one that it is still up.
 - after a release: ballistic flight from the current centre with the measured velocity,
   ``p(s) = c₀ + v₀ (s − s_r) − ½ g (s − s_r)² e_z``, until the centre reaches the floor at
   its half height; then at rest where it landed.

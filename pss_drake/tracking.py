@@ -33,16 +33,10 @@ detection is not an absent object: the object keeps its last track, with ``seen`
 than :attr:`TrackerConfig.close_range`, gives a biased centroid (the visible part's centre,
 and a projected area that no longer measures the object), yet a centroid that lies inside the
 body. Such a detection moves a track only when it lies beyond the object's circumradius
-(:attr:`Detections.reach`) from the latest sample, i.e. when the object has surely moved.
-Within it, the view still says that the object is about where it was: the track gets a
-sample repeating its latest one at the frame's time (:func:`_partial_view_within_reach`), so its
-velocity fit decays to the view's evidence (no motion beyond the circumradius) and its age
-stays that of the view. Without the first rule, the last biased view of a block passed at
+(:attr:`Detections.reach`) from the latest sample, i.e. when the object has surely moved;
+otherwise it is treated like a miss. Without this, the last biased view of a block passed at
 1 m, or of a panel lying at the bottom of the image, stayed the object's belief for the rest
-of the episode (0.2-0.6 m off in calibration pilots). Without the second, a stack block that
-tumbled to rest 1 m ahead of a braked robot, seen every frame from close by, kept the
-velocity of its fall and the age of its last whole view: it was answered ``lost`` to the
-horizon, with that row's 2 m radius about the robot.
+of the episode (0.2-0.6 m off in calibration pilots).
 
 When it does move the track, the sample is not the visible part's centroid either: the view
 only says that the centre lies within ``reach`` of every visible point, a disk in the plane
@@ -288,14 +282,14 @@ def _partial_on_track(old: ObjectTrack, detections: Detections, i: int) -> bool:
     return detections.partial is not None and bool(detections.partial[i]) and old.times.size > 0
 
 
-def _partial_view_within_reach(old: ObjectTrack, detections: Detections, i: int) -> bool:
-    """Whether object ``i`` is seen only partially (:attr:`Detections.partial`: cut off by
-    the image border, or from close by) within its :attr:`Detections.reach` of the track's
-    latest sample. Such a centroid is biased by up to about that much, so it only tells that
-    the object is about where it was: the track repeats its latest sample
-    (:func:`update_tracks`). Beyond it, the object has moved and the detection is kept."""
+def _partial_view_only(old: ObjectTrack, detections: Detections, i: int) -> bool:
+    """Whether object ``i`` of ``detections`` gives no measurement for its track: not seen,
+    or seen only partially (:attr:`Detections.partial`: cut off by the image border, or from
+    close by) within its :attr:`Detections.reach` of the track's latest sample. Such a
+    centroid is biased by up to about that much, so it only tells that the object is about
+    where it was; beyond it, the object has moved and the detection is kept."""
     if not detections.seen[i]:
-        return False
+        return True
     if not _partial_on_track(old, detections, i):
         return False
     moved = float(np.linalg.norm(detections.centroids[i] - old.centroids[-1]))
@@ -333,10 +327,9 @@ def update_tracks(
 
     A seen object gets the sample ``(time, centroid)`` appended (a partial view's sample is
     :func:`_partial_sample`), samples older than ``history`` before it dropped, its extent
-    replaced and its velocity refitted; one seen only partially and not moved
-    (:func:`_partial_view_within_reach`) gets its latest sample again at the frame's time (its
-    extent kept: a partial view's is a part's); an unseen one keeps everything but ``seen``
-    (False). A frame not newer than ``tracks.t`` (or with a NaN time) changes nothing.
+    replaced and its velocity refitted; an unseen one, or one seen only cut off and not moved
+    (:func:`_partial_view_only`), keeps everything but ``seen`` (False). A frame not newer
+    than ``tracks.t`` (or with a NaN time) changes nothing.
     """
     config = config or TrackerConfig()
     t = float(detections.time)
@@ -349,7 +342,7 @@ def update_tracks(
         )
     updated = []
     for i, old in enumerate(tracks.tracks):
-        if not detections.seen[i]:
+        if _partial_view_only(old, detections, i):
             updated.append(
                 ObjectTrack(
                     old.object_id,
@@ -362,10 +355,8 @@ def update_tracks(
                 )
             )
             continue
-        pinned = _partial_view_within_reach(old, detections, i)
-        sample = old.centroids[-1] if pinned else _partial_sample(old, detections, i)
         times = np.append(old.times, t)
-        centroids = np.vstack([old.centroids, sample])
+        centroids = np.vstack([old.centroids, _partial_sample(old, detections, i)])
         keep = times >= t - config.history - 1e-9
         times, centroids = times[keep], centroids[keep]
         recent = times >= t - config.velocity_window - 1e-9
@@ -374,7 +365,7 @@ def update_tracks(
                 old.object_id,
                 times,
                 centroids,
-                extent=old.extent.copy() if pinned else detections.extents[i].copy(),
+                extent=detections.extents[i].copy(),
                 velocity=fit_velocity(times[recent], centroids[recent]),
                 seen=True,
                 last_seen=t,

@@ -36,7 +36,6 @@ from pss_drake.conformal import (
     event_class,
     index_set_config,
     load_calibration,
-    occupancy_nodes,
     position_errors,
     predicted_occupancy,
     q_hat,
@@ -906,25 +905,3 @@ def test_lead_pooled_sigma_is_the_running_largest_over_each_rows_observation_tim
     assert np.all(sigma <= row + 1e-12)
     with pytest.raises(CalibrationError, match="lead pooling"):
         sigma_table(np.ones((2, 3, 4)), pooling="lead")
-
-
-def test_away_is_judged_after_the_first_node_of_a_stale_track():
-    # The ball, last seen 1 s before t_k, is forecast out along +y: its first node (its
-    # latest sample's centre, y 0.9) reaches into a workspace 0.8 m either side of the route,
-    # every later node (y 1.0 on) does not. That node is only where the ball was (the index
-    # set never scores it): the answer is away, not lost.
-    out = np.array([[0.5 * (k + 1), 0.0, 0.5 * (k + 1), 0.0] for k in range(5)])
-    prediction = EventPrediction(
-        T_K, (PANEL_EVENT, ObjectEvent("ball", "uncertain", "displacement", None, out))
-    )
-    region = (-1.0, 4.0, 0.8)
-    stale = Tracks(T_K, (TRACKS.get("panel"), _aged(TRACKS.get("ball"), LOST_AGE + 0.5)))
-    s = occupancy_nodes(prediction, ("panel", "ball"), MotionConfig())
-    fs = forecast(prediction, stale, [PANEL, BALL], MotionConfig(), future_times=s)
-    assert within_reach(fs[1].mean_xy[0], BALL.radius, region)
-    assert not within_reach(fs[1].mean_xy[1:], BALL.radius, region).any()
-    np.testing.assert_array_equal(away_from(fs, [PANEL, BALL], region), [False, False])
-    np.testing.assert_array_equal(
-        away_from(fs, [PANEL, BALL], region, stale=[False, True]), [False, True]
-    )
-    assert answer_classes(prediction, stale, [PANEL, BALL], region=region) == ["moving", "away"]

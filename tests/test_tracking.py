@@ -353,12 +353,10 @@ def _one(t, centroid, partial):
 
 def test_a_partial_view_moves_a_track_only_beyond_its_reach():
     tracks = update_tracks(initial_tracks(["a"]), _one(0.0, [1.0, 0.0, 0.2], partial=False))
-    # Seen cut off, within reach of the last sample: the object is about where it was, the
-    # latest sample repeated at the frame's time (the biased centroid is not taken).
+    # Seen cut off, within reach of the last sample: no new sample, not seen.
     after = update_tracks(tracks, _one(0.05, [1.2, 0.0, 0.2], partial=True)).get("a")
-    assert after.seen and after.times.tolist() == [0.0, 0.05] and after.last_seen == 0.05
+    assert not after.seen and after.times.tolist() == [0.0] and after.last_seen == 0.0
     np.testing.assert_array_equal(after.centroid, [1.0, 0.0, 0.2])
-    np.testing.assert_array_equal(after.extent, np.ones(3))
     # Beyond reach the object has moved: the sample is kept.
     moved = update_tracks(tracks, _one(0.05, [1.3, 0.0, 0.2], partial=True)).get("a")
     assert moved.seen and moved.times.tolist() == [0.0, 0.05]
@@ -368,37 +366,6 @@ def test_a_partial_view_moves_a_track_only_beyond_its_reach():
     assert first.get("a").seen
     whole = update_tracks(tracks, _one(0.05, [1.01, 0.0, 0.2], partial=False)).get("a")
     assert whole.seen and whole.times.tolist() == [0.0, 0.05]
-    # An unseen object keeps its track, not seen.
-    missed = Detections(
-        0.05,
-        np.array([False]),
-        np.full((1, 3), np.nan),
-        np.full((1, 3), np.nan),
-        np.zeros(1),
-        np.zeros(1, dtype=int),
-        np.array([False]),
-        np.array([0.25]),
-    )
-    gone = update_tracks(tracks, missed).get("a")
-    assert not gone.seen and gone.times.tolist() == [0.0] and gone.last_seen == 0.0
-
-
-def test_partial_views_of_an_object_come_to_rest_stop_its_velocity():
-    # A block tumbles to rest close ahead: whole views while it falls at 2 m/s, then only
-    # close (partial) views within reach. Its track must not keep the fall's velocity, nor
-    # the age of its last whole view (it was answered "lost" to the horizon).
-    tracks = initial_tracks(["a"])
-    for k in range(5):
-        tracks = update_tracks(tracks, _one(0.05 * k, [1.0 - 0.1 * k, 0.0, 0.2], partial=False))
-    assert tracks.get("a").velocity[0] == pytest.approx(-2.0)
-    t = 0.2
-    for _ in range(12):
-        t += 0.05
-        tracks = update_tracks(tracks, _one(t, [0.5, 0.05, 0.2], partial=True))
-    rest = tracks.get("a")
-    assert rest.seen and rest.last_seen == pytest.approx(t) and rest.times[-1] == pytest.approx(t)
-    np.testing.assert_allclose(rest.centroid, [0.6, 0.0, 0.2])
-    np.testing.assert_allclose(rest.velocity, np.zeros(3), atol=1e-9)
 
 
 def test_a_partial_view_that_moves_a_track_gives_the_nearest_centre_it_allows():
