@@ -33,8 +33,10 @@ def pss_filter_config(case: CaseSpec) -> FilterConfig:
     that leaves the robot inside the disk of debris at rest does not pin it there to the
     horizon. The current-geometry baselines keep the paper's filter, and so do the calibration
     runs (:mod:`pss_drake.diagrams.calibration`): the shipped calibration's trajectories were
-    run with it, and the rule only changes what the robot does once it stands inside such a
-    disk, which the calibration trajectories' answers before that moment do not see."""
+    run with it. The rule changes nothing until the robot stands inside such a disk; from
+    then on an episode's views, and so its answers, differ from a calibration run's, as they
+    already do wherever the conformal margin makes ``pss`` stop where ``pss_no_conformal``
+    walks on."""
     return FilterConfig(backup_horizon=backup_horizon(case), hold_violated=True)
 
 

@@ -103,8 +103,9 @@ class FilterConfig:
     came to rest beside it braked and stood there to the horizon; held, it may step out,
     sideways or back, but not deeper. Rows of moving disks, and rows with ``h ≥ 0``, are
     unchanged: inside a disk that moves the robot still brakes. (Holding every violated row
-    was tried: the stack's robot then walked on inside the 6.6 m disk of the target knocked
-    off the stack, and the target rolled into it in 4 of 50 configurations.)"""
+    was tried, in a pilot with two tracker changes since reverted: the stack's robot then
+    walked on inside the 6.6 m disk of the target knocked off the stack, and the target
+    rolled into it in 4 of 50 configurations.)"""
     hocbf: HocbfConfig = HocbfConfig()
     """Static obstacle / Plain CBF HOCBF gains (α₁ = k_b, α₂ = 3)."""
     qp: QpConfig = field(default_factory=QpConfig)
