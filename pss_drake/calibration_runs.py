@@ -157,8 +157,8 @@ def workspace(case) -> Region:
     y_max)``, from :data:`WORKSPACE_MARGIN` behind the start to as far past the goal, within
     :data:`WORKSPACE_HALF_WIDTH` of the route line. Meant as where the robot can reach, an
     assumption about the closed loop that does not hold: each result row's
-    ``max_route_offset`` measures it, and in the 2026-12-13 benchmark the robot's body left
-    this region in 76.7 % of the ``pss`` episodes (the waypoint planner's detours round a disk
+    ``max_route_offset`` measures it, and in the 2026-12-14 benchmark the robot's body left
+    this region in 86.7 % of the ``pss`` episodes (the waypoint planner's detours round a disk
     are as wide as the disk). Objects met out there are not covered by the guarantee."""
     return (
         float(case.start_x) - WORKSPACE_MARGIN,
