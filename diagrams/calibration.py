@@ -444,15 +444,18 @@ def resplit_coverage(
     n_cal = calibration.n_cal
     if not 0 < n_cal < score.size:
         raise ValueError(f"{score.size} scores cannot be re-split into {n_cal} + rest")
+    code = np.searchsorted(names, part)  # part name -> index into names (sorted)
     rng = np.random.default_rng(seed)
     rates = np.empty(n_resplits)
     for k in range(n_resplits):
         order = rng.permutation(score.size)
         cal, test = order[:n_cal], order[n_cal:]
         if calibration.quantile == "joint":
-            q = {name: q_hat(score[cal], calibration.delta) for name in names}
+            limit = q_hat(score[cal], calibration.delta)
         else:
-            q = {name: q_hat(score[cal][part[cal] == name], calibration.delta) for name in names}
-        limit = np.array([q[name] for name in part[test]])
+            q = np.array(
+                [q_hat(score[cal][code[cal] == i], calibration.delta) for i in range(len(names))]
+            )
+            limit = q[code[test]]
         rates[k] = float(np.mean(score[test] <= limit))
     return ResplitReport(rates, n_cal, score.size - n_cal, 1.0 - calibration.delta)

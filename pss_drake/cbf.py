@@ -169,7 +169,8 @@ class OccupancyGrid:
     - ``radii``: (n_obj, n_tau) occupancy radii plus ``r_R + ε`` [m] (the full clearance).
     - ``still``: (n_obj,) bool, the object's disk neither moves nor changes its radius by more
       than :data:`STILL_TOLERANCE` over all the occupancy's nodes (and is on the plane at
-      each); None: not computed (none is still).
+      each); None: not computed (the filter holds no rows,
+      :attr:`FilterConfig.hold_violated` False).
     """
 
     tau: np.ndarray
@@ -190,7 +191,8 @@ def occupancy_grid(occupancy: Occupancy, config: FilterConfig) -> OccupancyGrid:
         )
     tau = constraint_grid(occupancy.times, occupancy.t_k, config.grid_spacing)
     centers, radii = interpolate(occupancy, tau)
-    return OccupancyGrid(tau, centers, radii + config.clearance, still_disks(occupancy))
+    still = still_disks(occupancy) if config.hold_violated else None
+    return OccupancyGrid(tau, centers, radii + config.clearance, still)
 
 
 def still_disks(occupancy: Occupancy) -> np.ndarray:
@@ -330,13 +332,13 @@ def backup_rows(
     A[n_occ + 1 :] = rollout.terminal_rows(term.dsep_dp, term.dsep_dv)
     h[n_occ] = term.h_speed
     h[n_occ + 1 :] = term.h_separation
-    held = h.copy()
+    held = h
     if config.hold_violated and grid.still is not None and grid.still.any():
-        still = np.asarray(grid.still, dtype=bool)
+        held = h.copy()
         occ = held[:n_occ].reshape(n_obj, n_s)
-        occ[still] = np.maximum(occ[still], 0.0)
+        occ[grid.still] = np.maximum(occ[grid.still], 0.0)
         sep = held[n_occ + 1 :]
-        sep[still] = np.maximum(sep[still], 0.0)
+        sep[grid.still] = np.maximum(sep[grid.still], 0.0)
     alpha_h = held * config.alpha_S
     alpha_h[:n_occ] = held[:n_occ] * config.alpha_C
     b = A @ u_backup - alpha_h

@@ -209,7 +209,9 @@ def test_still_disks_are_those_that_neither_move_nor_grow():
     radii[3, :5] = 0.0  # parked above the robot at first
     occ = Occupancy(centers, radii, times, 0.0)
     np.testing.assert_array_equal(still_disks(occ), [True, False, False, False])
-    assert occupancy_grid(occ, CONFIG).still.tolist() == [True, False, False, False]
+    held = FilterConfig(hold_violated=True)
+    assert occupancy_grid(occ, held).still.tolist() == [True, False, False, False]
+    assert occupancy_grid(occ, CONFIG).still is None  # the paper's filter holds no rows
 
 
 def _inside_still_and_moving():
