@@ -31,9 +31,12 @@ def pss_filter_config(case: CaseSpec) -> FilterConfig:
     ``pss_oracle``): the paper's, with the scenario's backup horizon, and violated rows of
     still disks held (:attr:`~pss_drake.cbf.FilterConfig.hold_violated`): a prediction update
     that leaves the robot inside the disk of debris at rest does not pin it there to the
-    horizon. The current-geometry baselines keep the paper's filter. The calibration runs
-    (:mod:`pss_drake.diagrams.calibration`) use these settings too: a calibration run is the
-    ``pss_no_conformal`` episode as the benchmark runs it."""
+    horizon. The current-geometry baselines keep the paper's filter, and so do the calibration
+    runs (:mod:`pss_drake.diagrams.calibration`): the shipped calibration's trajectories were
+    run with it. The rule changes nothing until the robot stands inside such a disk; from
+    then on an episode's views, and so its answers, differ from a calibration run's, as they
+    already do wherever the conformal margin makes ``pss`` stop where ``pss_no_conformal``
+    walks on."""
     return FilterConfig(backup_horizon=backup_horizon(case), hold_violated=True)
 
 

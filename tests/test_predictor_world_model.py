@@ -671,38 +671,3 @@ def test_a_ball_out_of_view_rolls_through_its_lag_in_the_world():
     struck = answer.event("block")
     assert struck.attachment_state == "uncertain"
     assert struck.displacements[-1, 1] < -0.2
-
-
-def _sphere_inside_a_block(t_k=2.0):
-    # The stack's target, tracked falling past a block lying on the floor: its carried-on
-    # centre lies inside the block, 0.1 m from its side (replayed calibration trajectory 16:
-    # 0.27 m of overlap).
-    block = SceneObject("block", "block", 0.3, shape="box", size=(0.4, 0.4, 0.3), mass=0.9)
-    target = SceneObject("target", "target", 0.178, shape="sphere", size=(0.178,), mass=0.73)
-    times = np.arange(t_k - 0.5, t_k + 1e-9, 0.05)
-    v = np.array([0.0, 0.3, -0.1])
-    path = np.array([0.0, 0.1, 0.2]) + (times - t_k)[:, None] * v
-    tracks = [
-        make_track("block", times, np.tile([0.0, 0.0, 0.15], (times.size, 1)), [0.4] * 3, [0] * 3),
-        make_track("target", times, path, [0.36] * 3, v),
-    ]
-    return request(t_k, "stack", tracks, (block, target))
-
-
-def test_objects_rebuilt_overlapping_are_pushed_apart_not_thrown():
-    req = _sphere_inside_a_block()
-    thrown = WorldModelPredictor(
-        config=WorldModelConfig(rollout=RolloutConfig(separate=False))
-    ).predict(req)
-    answer = WorldModelPredictor().predict(req)
-    assert thrown.valid and answer.valid, (thrown.reason, answer.reason)
-
-    def planar(event):
-        return np.hypot(event.displacements[:, 1], event.displacements[:, 2])
-
-    # Left overlapping, MuJoCo's contact solver throws the sphere out of the block, far
-    # faster than it moved; pushed apart first, it moves on about as it was seen moving.
-    assert planar(thrown.event("target"))[0] > 1.0
-    assert planar(answer.event("target"))[0] < 0.5
-    # The block at rest does not give way to the sphere.
-    assert np.all(planar(answer.event("block")) < 0.1)

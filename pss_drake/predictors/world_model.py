@@ -42,26 +42,24 @@ scene's layout, like its shapes). Any other starts at its tracked centroid, upri
 so none is estimated; a box too low to stand lies in the resting orientation that fits its
 centre's height). Objects that rest within ``snap_tolerance`` of the floor or of an object
 below are set onto it (tracking noise would otherwise start them interpenetrating or
-dropping), and objects that still overlap are pushed apart, a moving one out of one at rest
-(:func:`_separate`: MuJoCo's contact solver would throw them apart). Objects at rest
-(tracked slower than ``rest_speed``, or not seen yet) start asleep, by touching group (in
-contact, or one above the other within ``stack_gap``), and a group keeps its pose until
-something awake touches it, then wakes as a whole (one MuJoCo sleep cycle): the rebuilt
-stack only approximates the real one, and left awake it swayed by itself, which made every
-standing stack "moving"; an object no rollout woke is answered ``secure`` (``grounded`` if
-it lies on the floor with nothing left to fall, like a fallen slab:
-:attr:`RolloutConfig.grounded_height`), any other ``uncertain``. A box last seen moving more
-than ``motion.carry_on`` s before ``t_k`` is *lost*: its velocity is long past, so it is
-taken to have come to rest where the carry-on left it (which stops where a falling box
-lands: :attr:`~pss_drake.motion.MotionConfig.land_speed`), dropped onto the support below,
-and answered ``uncertain`` (:attr:`RolloutConfig.lost`; a sphere rolls on); so is a box seen
-falling at ``t_k``, where it lands (:attr:`RolloutConfig.landing`). It is rolled out to
-``t_k`` + 2.5 s from the tracked velocities (a sphere on the floor rolls without slipping)
-under ``n_hypotheses`` sampled hypotheses (per-object mass factors, one friction
-coefficient, per-object speed and heading perturbations; the generator is seeded from
-``t_k``, so the same request gets the same answer), and each object's answer is the mean
-displacement of its body at dt = 0.5 ... 2.5 s from where the forecast takes it to be at
-``t_k`` (:func:`~pss_drake.motion.reference_centre`: a stale sample carried on at its
+dropping). Objects at rest (tracked slower than ``rest_speed``, or not seen yet) start
+asleep, by touching group (in contact, or one above the other within ``stack_gap``), and a
+group keeps its pose until something awake touches it, then wakes as a whole (one MuJoCo
+sleep cycle): the rebuilt stack only approximates the real one, and left awake it swayed by
+itself, which made every standing stack "moving"; an object no rollout woke is answered
+``secure`` (``grounded`` if it lies on the floor with nothing left to fall, like a fallen
+slab: :attr:`RolloutConfig.grounded_height`), any other ``uncertain``. A box last seen
+moving more than ``motion.carry_on`` s before ``t_k`` is *lost*: its velocity is long past,
+so it is taken to have come to rest where the carry-on left it (which stops where a falling
+box lands: :attr:`~pss_drake.motion.MotionConfig.land_speed`), dropped onto the support
+below, and answered ``uncertain`` (:attr:`RolloutConfig.lost`; a sphere rolls on); so is a
+box seen falling at ``t_k``, where it lands (:attr:`RolloutConfig.landing`). It is
+rolled out to ``t_k`` + 2.5 s from the tracked velocities (a sphere on the floor rolls
+without slipping) under ``n_hypotheses`` sampled hypotheses (per-object mass factors, one
+friction coefficient, per-object speed and heading perturbations; the generator is seeded
+from ``t_k``, so the same request gets the same answer), and each object's answer is the
+mean displacement of its body at dt = 0.5 ... 2.5 s from where the forecast takes it to be
+at ``t_k`` (:func:`~pss_drake.motion.reference_centre`: a stale sample carried on at its
 measured planar velocity; the placed centre for an object rebuilt there). A moving object
 whose latest sample is older than ``t_k`` (pipeline lag, or out of view) is not started
 there: the rollout begins up to ``motion.carry_on`` s before ``t_k`` with it where it was
