@@ -2,10 +2,10 @@
 
 A calibration trajectory (see :mod:`pss_drake.calibration_runs`) is an episode of the
 ``pss_no_conformal`` chain (camera, tracker, world-model predictor, no margin: the same
-predictions the calibrated method makes; filtered as the PSS methods are, with their held
-rows, :func:`~pss_drake.diagrams.pss.pss_filter_config`) on a case drawn with a fresh seed,
-run over the whole horizon (it does not stop at the goal), with the backend's answers
-recorded and the plant state logged every 0.1 s.
+predictions the calibrated method makes; filtered by the paper's Backup CBF, without the PSS
+methods' held rows, :func:`~pss_drake.diagrams.pss.pss_filter_config`) on a case drawn
+with a fresh seed, run over the whole horizon (it does not stop at the goal), with the
+backend's answers recorded and the plant state logged every 0.1 s.
 
 Trajectory ``i`` is a fixed function of ``i`` and the first seed: block ``b = i // 30`` uses
 seed ``seed + b``; inside the block the ten cases of each scenario interleave
@@ -59,22 +59,28 @@ from pss_drake.scenarios.base import N_POSES, CaseSpec, placed_inventory
 from pss_drake.scenarios.registry import SCENARIOS
 
 from .episode import build_episode, run_episode
-from .pss import pss_filter_config, pss_perception
+from .pss import pss_perception
 
 BLOCK = 30
 """Trajectories per seed: ten cases of each of the three scenarios."""
-TRAJECTORY_FORMAT = 11
+TRAJECTORY_FORMAT = 9
 """Layout of a saved trajectory: 2 adds the event class of every answer, 3 the class
 ``unseen`` (an answer for an object not measured yet), 5 the class ``doubtful``, 6 the class
 ``grounded``, 7 the class ``lost``, 8 the class ``away``
 (:func:`~pss_drake.conformal.answer_class`); 9 the world model's landing rule
 (:attr:`~pss_drake.predictors.world_model.RolloutConfig.landing`: the same layout, other
-answers); 10 was a tracker change, since reverted; 11 the world model's separation of
-rebuilt objects that start interpenetrating
-(:attr:`~pss_drake.predictors.world_model.RolloutConfig.separate`) and the PSS filter's held
-rows in every scenario (:func:`~pss_drake.diagrams.pss.pss_filter_config`: a calibration run
-is the ``pss_no_conformal`` episode as the benchmark runs it). Files of any other format are
-refused: their answers, classes or robot paths are not this code's."""
+answers). Format 4 also had a class ``stale`` (a still answer of an object last measured
+more than 0.5 s before), a part of ``still``: such a file is read as format 5, its stale
+answers as still (:data:`STALE_IN_FORMAT_4`). A ceiling trajectory of format 4 to 8 is read
+as format 9: only displacement forecasts (stack and dominoes) can be grounded, lost or away,
+or land, so its classes and answers are the same (:data:`CEILING_FORMATS`); a route-scene
+one is refused."""
+CEILING_FORMATS = (4, 5, 6, 7, 8)
+"""Earlier layouts still read for ceiling trajectories."""
+FORMAT_WITH_STALE = 4
+"""The earlier layout still read: its class ``stale`` is read as still."""
+STALE_IN_FORMAT_4 = 4
+"""The class index of ``stale`` in a format-4 trajectory."""
 CASES_PER_SCENARIO = 10
 
 
@@ -136,11 +142,7 @@ def run_trajectory(spec: TrajectorySpec) -> tuple[np.ndarray, np.ndarray, dict]:
         return occupancy
 
     episode = build_episode(
-        case,
-        "pss_no_conformal",
-        pose_index=spec.pose_index,
-        perception=perception,
-        filter_config=pss_filter_config(case),
+        case, "pss_no_conformal", pose_index=spec.pose_index, perception=perception
     )
     logged = {}
 
@@ -204,11 +206,16 @@ def save_trajectory(
 
 
 def load_trajectory(path: Path) -> tuple[np.ndarray | None, np.ndarray | None, dict]:
-    """``(errors, classes, meta)`` of a saved trajectory (arrays None for a failed one).
-    Raises ``ValueError`` for a file of another format than :data:`TRAJECTORY_FORMAT`."""
+    """``(errors, classes, meta)`` of a saved trajectory (arrays None for a failed one); a
+    format-4 file's stale answers are still (:data:`TRAJECTORY_FORMAT`). Raises
+    ``ValueError`` for a file of another format (older ones lack event classes, or some of
+    them), or a stack or dominoes file older than format 9."""
     with np.load(path) as f:
         meta = json.loads(str(f["meta"]))
-        if meta.get("format") != TRAJECTORY_FORMAT:
+        readable = meta.get("format") == TRAJECTORY_FORMAT or (
+            meta.get("scenario") == "ceiling" and meta.get("format") in CEILING_FORMATS
+        )
+        if not readable:
             raise ValueError(
                 f"{path} is a calibration trajectory of format {meta.get('format', 1)}, this "
                 f"code reads format {TRAJECTORY_FORMAT} (with its event classes); delete the "
@@ -216,7 +223,10 @@ def load_trajectory(path: Path) -> tuple[np.ndarray | None, np.ndarray | None, d
             )
         if meta.get("error"):
             return None, None, meta
-        return np.asarray(f["errors"], dtype=float), np.asarray(f["classes"]), meta
+        classes = np.asarray(f["classes"])
+        if meta["format"] == FORMAT_WITH_STALE:
+            classes = np.where(classes == STALE_IN_FORMAT_4, 0, classes)
+        return np.asarray(f["errors"], dtype=float), classes, meta
 
 
 def _run_and_save(directory: str, indices: list[int], seed0: int) -> list[dict]:

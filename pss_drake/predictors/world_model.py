@@ -312,16 +312,6 @@ class RolloutConfig:
     height (a box on its largest face, or near it; a sphere on the floor) has nothing left
     to fall: asleep through every rollout it is answered ``grounded``, not ``secure``, m. A
     standing domino or a block on a stack still holds its fall; debris does not."""
-    separate: bool = True
-    """Rebuilt objects that start interpenetrating by more than ``separation_tolerance`` are
-    pushed apart before the rollouts (:func:`_separate`). Tracked centres are noisy and carried
-    on, and MuJoCo's contact solver throws overlapping bodies apart: the stack's target,
-    rebuilt 0.27 m inside a fallen block as it fell past it, was answered leaving at 6 m/s
-    (2.9 m off after 0.5 s, 4.4 m after 1 s), and such answers set the stack's moving rows."""
-    separation_tolerance: float = 0.005
-    """Penetration left to the contact solver, m (its soft contacts resolve this much gently)."""
-    separation_passes: int = 20
-    """Most pushes per rebuild; each moves every pair still overlapping apart."""
     stack_gap: float = 0.1
     """Objects at rest one above the other (footprints overlapping) with a vertical gap up to
     this belong to one touching group even where they do not touch in the rebuild, m. A partial
@@ -662,53 +652,6 @@ def _build_model(
     return spec.compile()
 
 
-def _separate(
-    model: mujoco.MjModel,
-    data: mujoco.MjData,
-    bodies: np.ndarray,
-    movable: np.ndarray,
-    cfg: RolloutConfig,
-) -> np.ndarray:
-    """Push apart the rebuilt objects (free ``bodies``, inventory order) that start
-    interpenetrating by more than :attr:`RolloutConfig.separation_tolerance`, by moving their
-    start positions (``model.qpos0``, which ``mj_resetData`` restores) along the contact
-    normal; returns the start centres (n, 3). Of a pair, a ``movable`` object (moving, its
-    tracked centre carried on) gives way to one that is not; two alike share the push; the
-    floor never moves. Pushes repeat until no pair overlaps that much, at most
-    :attr:`RolloutConfig.separation_passes` times (objects pushed into others are pushed again)."""
-    index = {int(b): k for k, b in enumerate(bodies)}
-    address = model.jnt_qposadr[model.body_jntadr[bodies]]
-    movable = np.asarray(movable, dtype=bool)
-    for _ in range(cfg.separation_passes):
-        mujoco.mj_resetData(model, data)
-        mujoco.mj_forward(model, data)
-        shift = np.zeros((len(bodies), 3))
-        for contact in data.contact[: data.ncon]:
-            depth = -float(contact.dist) - cfg.separation_tolerance
-            if depth <= 0.0:
-                continue
-            pair = [index.get(int(model.geom_bodyid[g])) for g in (contact.geom1, contact.geom2)]
-            share = np.array([0.0 if k is None else 1.0 for k in pair])
-            if pair[0] is not None and pair[1] is not None and movable[pair[0]] != movable[pair[1]]:
-                share = np.array([float(movable[pair[0]]), float(movable[pair[1]])])
-            if share.sum() == 0.0:
-                continue
-            share /= share.sum()
-            normal = np.asarray(contact.frame[:3], dtype=float)  # from geom1 toward geom2
-            for k, sign, part in zip(pair, (-1.0, 1.0), share, strict=True):
-                if k is not None and part > 0.0:
-                    push = sign * part * depth * normal
-                    # The largest push along each axis of the object's contacts this pass.
-                    shift[k] = np.where(np.abs(push) > np.abs(shift[k]), push, shift[k])
-        if not np.any(shift):
-            break
-        for k, adr in enumerate(address):
-            model.qpos0[adr : adr + 3] += shift[k]
-    mujoco.mj_resetData(model, data)
-    mujoco.mj_forward(model, data)
-    return np.array(data.xpos[bodies], dtype=float)
-
-
 def _touching_groups(
     model: mujoco.MjModel,
     data: mujoco.MjData,
@@ -898,8 +841,6 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
     model = _build_model(inventory, centres, quats, cfg)
     data = mujoco.MjData(model)
     bodies = np.array([model.body(obj.object_id).id for obj in inventory])
-    if cfg.separate:
-        centres = _separate(model, data, bodies, ~_at_rest(velocities, cfg) & ~unmoved, cfg)
     at_rest, groups = _sleep_at_rest(
         model, data, bodies, _at_rest(velocities, cfg), centres, half, cfg
     )
