@@ -58,6 +58,12 @@ def backup_horizon(case: CaseSpec) -> float:
     return BACKUP_HORIZON.get(case.scenario, DEFAULT_BACKUP_HORIZON)
 
 
+def paper_filter_config(case: CaseSpec) -> FilterConfig:
+    """The paper's Backup CBF settings for ``case``: the defaults with the scenario's backup
+    horizon (:func:`backup_horizon`). An episode is filtered with them unless given others."""
+    return FilterConfig(backup_horizon=backup_horizon(case))
+
+
 GOAL_HOLD = 0.5
 """An episode ends this long after the robot reached its goal, s."""
 
@@ -146,7 +152,7 @@ def build_episode(
     go1 = add_episode_go1(builder, scene, go1_scene, pose, policy=policy)
     plant = go1.plant
     objects, measured = add_object_geometry(builder, case, scene, plant)
-    config = filter_config or FilterConfig(backup_horizon=backup_horizon(case))
+    config = filter_config or paper_filter_config(case)
     static = fixed_obstacles(model, scene.fixed_obstacles)
 
     # Filter state: measured position, commanded velocity.

@@ -10,6 +10,7 @@ conformal margin.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 from pss_drake.calibration_runs import workspace
@@ -23,7 +24,7 @@ from pss_drake.systems.conformal import ConformalOccupancy
 from pss_drake.systems.perception import ObjectTracker, PrivilegedTracks, RgbdCamera
 from pss_drake.systems.predictor import EventPredictor
 
-from .episode import Episode, PerceptionContext, backup_horizon, build_episode
+from .episode import Episode, PerceptionContext, build_episode, paper_filter_config
 
 
 def pss_filter_config(case: CaseSpec) -> FilterConfig:
@@ -37,7 +38,7 @@ def pss_filter_config(case: CaseSpec) -> FilterConfig:
     then on an episode's views, and so its answers, differ from a calibration run's, as they
     already do wherever the conformal margin makes ``pss`` stop where ``pss_no_conformal``
     walks on."""
-    return FilterConfig(backup_horizon=backup_horizon(case), hold_violated=True)
+    return dataclasses.replace(paper_filter_config(case), hold_violated=True)
 
 
 def pss_perception(
