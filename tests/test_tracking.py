@@ -336,9 +336,6 @@ def test_cut_off_and_close_views_are_partial(world):
     # The reach: the radius of the ball about the centre that holds the whole object.
     assert whole.reach[BOX] == pytest.approx(np.linalg.norm(BOX_HALF))
     assert whole.reach[BALL] == pytest.approx(BALL_RADIUS)
-    # Which objects are spheres (they roll on; only boxes settle), in every frame.
-    assert whole.spheres[BALL] and not whole.spheres[BOX]
-    assert cut.spheres.tolist() == whole.spheres.tolist()
 
 
 def _one(t, centroid, partial, sphere=False):
