@@ -338,7 +338,7 @@ def test_cut_off_and_close_views_are_partial(world):
     assert whole.reach[BALL] == pytest.approx(BALL_RADIUS)
 
 
-def _one(t, centroid, partial, sphere=False):
+def _one(t, centroid, partial):
     return Detections(
         time=t,
         seen=np.array([True]),
@@ -348,7 +348,6 @@ def _one(t, centroid, partial, sphere=False):
         pixels=np.array([50]),
         partial=np.array([partial]),
         reach=np.array([0.25]),
-        spheres=np.array([sphere]),
     )
 
 
@@ -394,14 +393,8 @@ def test_an_object_seen_only_in_partial_views_within_reach_settles():
         pixels=np.array([0]),
         partial=np.array([False]),
         reach=np.array([0.25]),
-        spheres=np.array([False]),
     )
     np.testing.assert_allclose(update_tracks(tracks, missed).get("a").velocity, [1.0, 0.0, 0.0])
-    # A sphere rolls on: its partial views settle nothing, nor do views of unknown shape.
-    ball = update_tracks(tracks, _one(0.6, [1.2, 0.0, 0.2], partial=True, sphere=True))
-    np.testing.assert_allclose(ball.get("a").velocity, [1.0, 0.0, 0.0])
-    unknown = dataclasses.replace(_one(0.6, [1.2, 0.0, 0.2], partial=True), spheres=None)
-    np.testing.assert_allclose(update_tracks(tracks, unknown).get("a").velocity, [1.0, 0.0, 0.0])
     # Switched off, the fitted velocity stays.
     kept = update_tracks(
         tracks, _one(0.6, [1.2, 0.0, 0.2], partial=True), TrackerConfig(settle_after=None)
