@@ -36,11 +36,7 @@ body. Such a detection moves a track only when it lies beyond the object's circu
 (:attr:`Detections.reach`) from the latest sample, i.e. when the object has surely moved;
 otherwise it is treated like a miss. Without this, the last biased view of a block passed at
 1 m, or of a panel lying at the bottom of the image, stayed the object's belief for the rest
-of the episode (0.2-0.6 m off in calibration pilots). Such views still tell that the object
-stayed within reach of its latest sample: after :attr:`TrackerConfig.settle_after` s of them
-the track's velocity is zero (the object is at rest where it was last measured). Without this,
-a block that fell within the close range kept the velocity of its fall, and was taken for an
-object lost from view while moving (a 3 m disk in front of the robot, to the horizon).
+of the episode (0.2-0.6 m off in calibration pilots).
 
 When it does move the track, the sample is not the visible part's centroid either: the view
 only says that the centre lies within ``reach`` of every visible point, a disk in the plane
