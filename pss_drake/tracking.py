@@ -79,10 +79,6 @@ class TrackerConfig:
     """A detection whose centroid is nearer the camera than this [m] is *partial* like a
     cut-off one (:attr:`Detections.partial`): seen from close by, the perspective view of
     the near faces biases the centroid by up to ~0.25 m (measured on the stack blocks)."""
-    settle_after: float | None = 0.5
-    """A track whose object is seen only in partial views within reach of its latest sample
-    (:func:`_partial_view_only`) for this long after that sample is at rest: its velocity
-    becomes zero, s (None: the velocity fitted before stays)."""
 
 
 @dataclass(frozen=True)
@@ -324,14 +320,6 @@ def _partial_sample(old: ObjectTrack, detections: Detections, i: int) -> np.ndar
     return sample
 
 
-def _settled(old: ObjectTrack, detections: Detections, i: int, config: TrackerConfig) -> bool:
-    """Whether object ``i``, seen in a partial view within reach of its track's latest sample
-    (:func:`_partial_view_only`), has stayed there :attr:`TrackerConfig.settle_after` s."""
-    if config.settle_after is None or not detections.seen[i] or old.times.size == 0:
-        return False
-    return float(detections.time) - float(old.times[-1]) >= config.settle_after - 1e-9
-
-
 def update_tracks(
     tracks: Tracks, detections: Detections, config: TrackerConfig | None = None
 ) -> Tracks:
@@ -355,16 +343,13 @@ def update_tracks(
     updated = []
     for i, old in enumerate(tracks.tracks):
         if _partial_view_only(old, detections, i):
-            velocity = old.velocity
-            if _settled(old, detections, i, config):
-                velocity = np.zeros(3)
             updated.append(
                 ObjectTrack(
                     old.object_id,
                     old.times,
                     old.centroids,
                     old.extent,
-                    velocity,
+                    old.velocity,
                     seen=False,
                     last_seen=old.last_seen,
                 )
