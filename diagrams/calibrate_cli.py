@@ -22,6 +22,7 @@ from pss_drake.conformal import (
 )
 
 from .calibration import (
+    MIN_SUPPORT,
     calibration_from_runs,
     coverage_of_held_out,
     generate,
@@ -80,6 +81,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="row",
         help="sigma per index-set row over all its times (default), per index entry (paper),"
         " per row and observation time, or per row and future time (lead)",
+    )
+    parser.add_argument(
+        "--min-support",
+        type=int,
+        default=MIN_SUPPORT,
+        metavar="N",
+        help=f"a sigma row with entries from fewer than N training trajectories also takes its"
+        f" event class's sigma where larger (default {MIN_SUPPORT}; 0: only empty rows do)",
     )
     parser.add_argument(
         "--quantile",
@@ -154,6 +163,7 @@ def main(args: argparse.Namespace) -> int:
             class_split=args.class_split,
             pooling=args.sigma,
             quantile=args.quantile,
+            min_support=args.min_support,
         )
         out = save_calibration(args.out or args.dir / "calibration.json", calibration)
     figures = {

@@ -72,6 +72,9 @@ TRAJECTORY_FORMAT = 10
 rule (:attr:`~pss_drake.tracking.TrackerConfig.settle_after`): the same layout, other tracks and
 answers in every scenario, so files of earlier formats are refused."""
 CASES_PER_SCENARIO = 10
+MIN_SUPPORT = 10
+"""A sigma row with entries from fewer training trajectories than this (of 60 per scenario)
+also takes its event class's sigma where larger (:func:`calibration_from_runs`)."""
 
 
 @dataclass(frozen=True)
@@ -296,6 +299,7 @@ def calibration_from_runs(
     class_split: bool = True,
     pooling: str = "row",
     quantile: str = "joint",
+    min_support: int = MIN_SUPPORT,
 ) -> CalibrationSet:
     """The calibration set of trajectories ``0 … n_train - 1`` (sigma) and ``n_train …
     n_train + n_cal - 1`` (scores, q_hat) saved in ``directory``.
@@ -309,7 +313,10 @@ def calibration_from_runs(
     and a later trajectory that errs where the 30 happened not to sets q_hat (on the
     shipped calibration's trajectories: q_hat 2.87 per object entry, 5.29 per object-and-
     class entry, 1.16 per object row, 1.30 per object-and-class row). ``quantile``: one
-    joint q_hat, or one per scenario (:class:`~pss_drake.conformal.CalibrationSet`)."""
+    joint q_hat, or one per scenario (:class:`~pss_drake.conformal.CalibrationSet`).
+    ``min_support`` (:data:`MIN_SUPPORT`): a row fewer training trajectories than that have an
+    entry of also takes its class's sigma where larger (see
+    :func:`~pss_drake.conformal.sigma_table`)."""
     train, train_meta = _gather(directory, range(n_train), class_split)
     cal, cal_meta = _gather(directory, range(n_train, n_train + n_cal), class_split)
     index_sets = {s: scenario_index_set(s, class_split=class_split) for s in SCENARIOS}
@@ -325,11 +332,18 @@ def calibration_from_runs(
         "split": "by whole trajectory: the first n_train of the stream train sigma, the next "
         "n_cal give the scores",
         "command": f"pss-drake calibrate --n-train {n_train} --n-cal {n_cal} --seed {seed0} "
-        f"--sigma {pooling} --quantile {quantile} "
+        f"--sigma {pooling} --min-support {min_support} --quantile {quantile} "
         + ("--class-split" if class_split else "--no-class-split"),
     }
     return calibrate_set(
-        train, cal, index_sets, delta=delta, settings=settings, pooling=pooling, quantile=quantile
+        train,
+        cal,
+        index_sets,
+        delta=delta,
+        settings=settings,
+        pooling=pooling,
+        quantile=quantile,
+        min_support=min_support,
     )
 
 

@@ -554,17 +554,41 @@ def _in_set(mask: np.ndarray | None, shape: tuple[int, ...]) -> np.ndarray:
     return np.broadcast_to(mask[None], shape)
 
 
-def _stand_in_rows(empty: np.ndarray, groups: Sequence[str] | None) -> list[np.ndarray]:
-    """For each row (n_rows,) the rows whose sigma an empty one takes: the non-empty rows of
-    its group, or with none (or no ``groups``) every non-empty row."""
+def _stand_in_rows(
+    empty: np.ndarray, groups: Sequence[str] | None, sparse: np.ndarray | None = None
+) -> list[np.ndarray]:
+    """For each row (n_rows,) the rows whose sigma an empty or ``sparse`` one takes: the
+    well-supported rows (neither empty nor sparse) of its group, or with none (or no
+    ``groups``) every well-supported row; with none at all, every non-empty row."""
+    sparse = empty if sparse is None else (np.asarray(sparse, dtype=bool) | empty)
     labels = np.asarray(groups if groups is not None else [""] * empty.size)
     if labels.shape != empty.shape:
         raise CalibrationError(f"{labels.size} row groups for {empty.size} rows")
+    donors = ~sparse if np.any(~sparse) else ~empty
     out = []
     for label in labels:
-        same = np.flatnonzero((labels == label) & ~empty)
-        out.append(same if same.size else np.flatnonzero(~empty))
+        same = np.flatnonzero((labels == label) & donors)
+        out.append(same if same.size else np.flatnonzero(donors))
     return out
+
+
+def _widen_rows(table: np.ndarray, rows: np.ndarray, stand_in: list[np.ndarray]) -> np.ndarray:
+    """``table`` (n_rows, ...) with each of ``rows`` raised, entry by entry, to the largest of
+    its stand-in rows (:func:`_stand_in_rows`); an empty row's own entries are -inf."""
+    out = np.array(table, dtype=float, copy=True)
+    for i in np.flatnonzero(rows):
+        out[i] = np.maximum(table[i], table[stand_in[i]].max(axis=0))
+    return out
+
+
+def row_support(train_errors: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """How many training trajectories have a finite error in each row of the index set
+    (n_rows,): the evidence behind the row's sigma."""
+    errors = np.asarray(train_errors, dtype=float)
+    finite = np.isfinite(errors)
+    if mask is not None:
+        finite = finite & _in_set(mask, errors.shape[1:])[None]
+    return finite.reshape(errors.shape[0], errors.shape[1], -1).any(axis=2).sum(axis=0)
 
 
 def row_groups(index_set: IndexSet) -> tuple[str, ...] | None:
@@ -580,6 +604,7 @@ def sigma_table(
     mask: np.ndarray | None = None,
     pooling: str = "index",
     groups: Sequence[str] | None = None,
+    min_support: int = 0,
 ) -> np.ndarray:
     """sigma per index: the largest finite training error, floored at :data:`SIGMA_FLOOR`.
 
@@ -604,7 +629,12 @@ def sigma_table(
     an empty row takes the largest of the other rows *of its group* (any row where its group
     has none): no training answer filed a fallen block2 as grounded, and the largest of all
     rows gave it the moving target's 6.9 m where the other blocks' grounded rows say 0.3-0.4 m.
-    Any such rule is a fixed function of the training set, so the guarantee holds. Raises
+    With ``min_support`` a row that fewer training trajectories than that have an entry of
+    (:func:`row_support`) takes the larger of its own sigma and its stand-in's, entry by
+    entry (the stand-in drawn from the rows with enough support): the largest of a handful of
+    errors underestimates the row's spread, and a calibration trajectory that errs there by
+    more sets the scores' tail (0: only empty rows take a stand-in, the earlier rule). Any
+    such rule is a fixed function of the training set, so the guarantee holds. Raises
     :class:`CalibrationError` if an index has no finite training error and there is no mask,
     or no row has one anywhere in the set.
     """
@@ -615,9 +645,12 @@ def sigma_table(
         raise CalibrationError(
             f"train_errors must be (N_train >= 1, *index_shape), got {errors.shape}"
         )
+    if min_support < 0:
+        raise CalibrationError(f"min_support must be >= 0, got {min_support}")
     inside = _in_set(mask, errors.shape[1:]) if mask is not None else None
     errors = _as_index_array(errors, errors.shape[1:], "train_errors")
     finite = np.isfinite(errors)
+    sparse = row_support(errors, mask) < min_support
     seen = finite.any(axis=0)
     if inside is None and not np.all(seen):
         n_bad = int(np.count_nonzero(~seen))
@@ -635,14 +668,11 @@ def sigma_table(
             )
         # A row no training trajectory has an entry of (an object never predicted to move):
         # the largest sigma of its group's rows (or of any row), a conservative extension.
+        # A row only a few had an entry of: the larger of its own and that extension.
         empty_rows = ~np.isfinite(largest)
-        stand_in = _stand_in_rows(empty_rows, groups)
-        largest = np.array(
-            [
-                largest[stand_in[i]].max() if empty_rows[i] else largest[i]
-                for i in range(largest.size)
-            ]
-        )
+        stand_in = _stand_in_rows(empty_rows, groups, sparse)
+        largest = _widen_rows(largest, empty_rows | sparse, stand_in)
+        sparse = sparse & ~empty_rows
         shape = (errors.shape[1],) + (1,) * (errors.ndim - 2)
         if pooling in ("observation", "lead") and errors.ndim != 4:
             raise CalibrationError(
@@ -654,14 +684,16 @@ def sigma_table(
             # future time without any (before the first with one): the row's largest.
             per_lead = np.maximum.accumulate(rows.max(axis=(0, 2)), axis=1)
             per_lead = np.where(np.isfinite(per_lead), per_lead, largest[:, None])
-            per_lead = np.maximum.accumulate(per_lead, axis=1)
+            per_lead = np.maximum.accumulate(_widen_rows(per_lead, sparse, stand_in), axis=1)
             return np.broadcast_to(
                 np.maximum(per_lead, SIGMA_FLOOR)[:, None, :], errors.shape[1:]
             ).copy()
         if pooling == "observation":
             # Per row and observation time; an observation time without any: the row's.
             per_obs = rows.max(axis=(0, 3))
-            per_obs = np.where(np.isfinite(per_obs), per_obs, largest[:, None])
+            per_obs = _widen_rows(
+                np.where(np.isfinite(per_obs), per_obs, largest[:, None]), sparse, stand_in
+            )
             return np.broadcast_to(
                 np.maximum(per_obs, SIGMA_FLOOR)[..., None], errors.shape[1:]
             ).copy()
@@ -685,10 +717,10 @@ def sigma_table(
     # A row no training trajectory has an entry of (a class no answer of that object had):
     # at each entry the largest sigma of its group's rows (or of any row), a conservative
     # extension.
-    stand_in = _stand_in_rows(empty, groups)
-    for i in np.flatnonzero(empty):
-        sigma[i] = sigma[stand_in[i]].max(axis=0)
-    return sigma
+    # A row only a few had an entry of: entry by entry the larger of its own and that.
+    stand_in = _stand_in_rows(empty, groups, sparse)
+    sigma[empty] = -np.inf
+    return _widen_rows(sigma, empty | sparse, stand_in)
 
 
 def scores(cal_errors: np.ndarray, sigma: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
@@ -974,10 +1006,12 @@ def calibrate_set(
     settings: Mapping[str, Any] | None = None,
     pooling: str = "index",
     quantile: str = "joint",
+    min_support: int = 0,
 ) -> CalibrationSet:
-    """sigma per part from its training errors (:func:`sigma_table` with ``pooling``), the
-    scores of each part's calibration trajectories on its own index set, and one q_hat of
-    all the scores or, with ``quantile="part"``, one per part (:class:`CalibrationSet`).
+    """sigma per part from its training errors (:func:`sigma_table` with ``pooling`` and
+    ``min_support``), the scores of each part's calibration trajectories on its own index
+    set, and one q_hat of all the scores or, with ``quantile="part"``, one per part
+    (:class:`CalibrationSet`).
 
     ``train_errors[name]`` (N_train_k, *index_sets[name].shape), ``cal_errors[name]``
     (N_cal_k, …) [m]; a part may have no calibration trajectories (an empty array)."""
@@ -986,7 +1020,9 @@ def calibrate_set(
         if name not in train_errors or name not in cal_errors:
             raise CalibrationError(f"part {name!r} has no training or calibration errors")
         train = _as_index_array(train_errors[name], index_set.shape, f"train_errors[{name!r}]")
-        sigma[name] = sigma_table(train, index_set.mask, pooling, row_groups(index_set))
+        sigma[name] = sigma_table(
+            train, index_set.mask, pooling, row_groups(index_set), min_support=min_support
+        )
         cal = np.asarray(cal_errors[name], dtype=float).reshape(-1, *index_set.shape)
         r[name] = scores(cal, sigma[name], index_set.mask)
         n_train[name] = train.shape[0]
@@ -1002,7 +1038,12 @@ def calibrate_set(
         q_hat=q,
         delta=delta,
         n_train=n_train,
-        settings={"sigma_pooling": pooling, "quantile": quantile, **dict(settings or {})},
+        settings={
+            "sigma_pooling": pooling,
+            "sigma_min_support": min_support,
+            "quantile": quantile,
+            **dict(settings or {}),
+        },
         created=_creation_info(),
         quantile=quantile,
     )

@@ -216,6 +216,7 @@ def test_calibrate_command_end_to_end(tmp_path, capsys):
         calibration=None,
         class_split=False,
         sigma="index",
+        min_support=0,
         quantile="part",
         resplits=0,
         json=True,
@@ -246,19 +247,31 @@ def test_calibrate_command_end_to_end(tmp_path, capsys):
     report = held_out_coverage(args.dir, cal, range(3, 6))
     assert report.overall.n == 3 and report.overall.covered == 3  # q_hat = inf covers all
     # A failed trajectory is kept and scores +inf.
-    from pss_drake.diagrams.calibration import calibration_from_runs, save_trajectory
+    from pss_drake.diagrams.calibration import (
+        MIN_SUPPORT,
+        calibration_from_runs,
+        save_trajectory,
+    )
 
     save_trajectory(args.dir, None, {"index": 5, "scenario": "dominoes", "error": "boom"})
     broken = calibration_from_runs(args.dir, n_train=3, n_cal=3)
     assert np.isinf(broken.scores["dominoes"]).all()
     assert broken.settings["failed_trajectories"] == 1
     assert broken.settings["sigma_pooling"] == "row" and broken.settings["class_split"]
+    assert broken.settings["sigma_min_support"] == MIN_SUPPORT
+    assert f"--min-support {MIN_SUPPORT}" in broken.settings["command"]
+    assert cal.settings["sigma_min_support"] == 0  # what the command was given
     assert broken.part("stack").index_set.object_ids[:2] == ("block0@still", "block0@moving")
     # The paper's normaliser: per object, per index entry.
-    paper = calibration_from_runs(args.dir, n_train=3, n_cal=3, class_split=False, pooling="index")
+    paper = calibration_from_runs(
+        args.dir, n_train=3, n_cal=3, class_split=False, pooling="index", min_support=0
+    )
     assert paper.part("stack").index_set.object_ids[0] == "block0"
     assert paper.settings["sigma_pooling"] == "index"
-    assert "--sigma index --quantile joint --no-class-split" in paper.settings["command"]
+    assert (
+        "--sigma index --min-support 0 --quantile joint --no-class-split"
+        in paper.settings["command"]
+    )
     # A file of an earlier format is refused in every scenario: format 10's tracker settles
     # objects seen only in partial views, which changes the tracks and answers of all three.
     for index in (0, 1):

@@ -40,6 +40,7 @@ from pss_drake.conformal import (
     predicted_occupancy,
     q_hat,
     row_groups,
+    row_support,
     save_calibration,
     scores,
     sigma_lookup,
@@ -855,6 +856,38 @@ def test_an_empty_row_takes_the_sigma_of_its_class(pooling):
     train[:, 1] = np.nan
     np.testing.assert_allclose(sigma_table(train, mask, pooling=pooling, groups=groups)[3], 2.0)
     assert row_groups(IndexSet(("a", "b"), (1.0,), (0.5,))) is None
+
+
+@pytest.mark.parametrize("pooling", ["row", "index", "observation", "lead"])
+def test_a_sparsely_supported_row_also_takes_the_sigma_of_its_class(pooling):
+    # Rows a@lost, b@lost, c@lost over 12 training trajectories; only 3 of them have an
+    # answer of b as lost (errors 0.2), a and c have 12 and 10 (errors up to 1.0 and 0.6).
+    train = np.full((12, 3, 2, 5), np.nan)
+    train[:, 0] = np.linspace(0.1, 1.0, 12)[:, None, None]
+    train[:3, 1] = 0.2
+    train[:10, 2] = 0.6
+    train[0, 2, 1, 4] = 9.0  # outside the set: counts for nothing
+    mask = np.ones((2, 5), dtype=bool)
+    mask[1, 4] = False
+    np.testing.assert_array_equal(row_support(train, mask), [12, 3, 10])
+    groups = ("lost", "lost", "lost")
+    plain = sigma_table(train, mask, pooling=pooling, groups=groups)
+    np.testing.assert_allclose(plain[1][mask], 0.2)  # min_support 0: its own three errors
+    sigma = sigma_table(train, mask, pooling=pooling, groups=groups, min_support=10)
+    # b takes the larger of its own and the well-supported rows' (a and c: 1.0) ...
+    np.testing.assert_allclose(sigma[1][mask], 1.0)
+    # ... the others keep theirs, and no entry shrinks.
+    np.testing.assert_array_equal(sigma[[0, 2]], plain[[0, 2]])
+    assert np.all(sigma >= plain)
+    # With c under the bar too, only a is a donor; with every row under it, the non-empty
+    # rows are (a row never shrinks below its own).
+    np.testing.assert_allclose(
+        sigma_table(train, mask, pooling=pooling, groups=groups, min_support=11)[2][mask], 1.0
+    )
+    every = sigma_table(train, mask, pooling=pooling, groups=groups, min_support=13)
+    np.testing.assert_array_equal(every, np.maximum(plain, plain.max(axis=0)))
+    with pytest.raises(CalibrationError, match="min_support"):
+        sigma_table(train, mask, pooling=pooling, min_support=-1)
 
 
 def _pooling_case(seed):
