@@ -69,10 +69,8 @@ TRAJECTORY_FORMAT = 10
 ``grounded``, 7 the class ``lost``, 8 the class ``away``
 (:func:`~pss_drake.conformal.answer_class`); 9 the world model's landing rule
 (:attr:`~pss_drake.predictors.world_model.RolloutConfig.landing`), 10 the tracker's settling
-rule (:attr:`~pss_drake.tracking.TrackerConfig.settle_after`; on the routes only,
-:func:`~pss_drake.diagrams.pss.pss_tracker_config`): the same layout, other tracks and answers
-in the stack and dominoes. Files of earlier formats are refused, the ceiling's too (one rule
-for all, though its tracks are those of format 9)."""
+rule (:attr:`~pss_drake.tracking.TrackerConfig.settle_after`): the same layout, other tracks and
+answers in every scenario, so files of earlier formats are refused."""
 CASES_PER_SCENARIO = 10
 MIN_SUPPORT = 10
 """A sigma row with entries from fewer training trajectories than this (of 60 per scenario)

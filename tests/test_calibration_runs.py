@@ -273,7 +273,7 @@ def test_calibrate_command_end_to_end(tmp_path, capsys):
         in paper.settings["command"]
     )
     # A file of an earlier format is refused in every scenario: format 10's tracker settles
-    # boxes seen only in partial views on the routes, which changes their tracks and answers.
+    # objects seen only in partial views, which changes the tracks and answers of all three.
     for index in (0, 1):
         path = trajectory_path(args.dir, index)
         with np.load(path) as f:
