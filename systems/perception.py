@@ -111,11 +111,6 @@ class ObjectTracker(LeafSystem):
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, offset, self._update)
         self.DeclareForcedUnrestrictedUpdateEvent(self._update)
 
-    @property
-    def config(self) -> TrackerConfig:
-        """The tracker's settings."""
-        return self._config
-
     def _update(self, context: Context, state: State) -> None:
         tracks = context.get_abstract_state(self._tracks).get_value()
         frame: RgbdFrame = self._rgbd.Eval(context)

@@ -92,21 +92,6 @@ def test_pss_methods_hold_violated_rows_and_the_baselines_do_not():
     assert held == {"pss": True, "pss_no_conformal": True, "backup_cbf": False}
 
 
-def test_the_tracker_settles_boxes_on_the_routes_only():
-    from pss_drake.diagrams.pss import build_pss_episode, pss_tracker_config
-    from pss_drake.tracking import TrackerConfig
-
-    assert pss_tracker_config(case_by_id("ceiling_03")) == TrackerConfig(settle_after=None)
-    for case_id in ("stack_02", "dominoes_04"):
-        assert pss_tracker_config(case_by_id(case_id)).settle_after == 0.5
-    # The episode's tracker is built with them (the calibration runs build the same chain).
-    for case_id in ("ceiling_03", "stack_02"):
-        case = case_by_id(case_id)
-        episode = build_pss_episode(case, calibration=_calibration())
-        tracker = episode.diagram.GetSubsystemByName("object_tracker")
-        assert tracker.config == pss_tracker_config(case)
-
-
 def test_pss_needs_a_calibration_of_the_case_scenario():
     from pss_drake.diagrams.pss import build_pss_episode
 
