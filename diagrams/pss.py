@@ -23,25 +23,8 @@ from pss_drake.scenarios.base import CaseSpec, placed_inventory
 from pss_drake.systems.conformal import ConformalOccupancy
 from pss_drake.systems.perception import ObjectTracker, PrivilegedTracks, RgbdCamera
 from pss_drake.systems.predictor import EventPredictor
-from pss_drake.tracking import TrackerConfig
 
 from .episode import Episode, PerceptionContext, build_episode, paper_filter_config
-
-
-def pss_tracker_config(case: CaseSpec) -> TrackerConfig:
-    """The object tracker's settings for ``case``: on the routes (stack, dominoes) a box seen
-    only in partial views within its reach for half a second settles
-    (:attr:`~pss_drake.tracking.TrackerConfig.settle_after`), on the ceiling it does not.
-
-    Settling serves the displacement forecasts' *lost* class: without it, a block come to
-    rest close by kept its fall's velocity and was answered lost to the horizon. The
-    ceiling's answers are mechanisms, never lost, and there settling only moved the fallen
-    panel's answers from moving to still where its last whole view put it (0.14 m off in
-    calibration trajectories 33 and 60): its still row's sigma rose from 0.05 to 0.14 m and
-    with it the radius the robot passes the debris at."""
-    if case.scenario == "ceiling":
-        return TrackerConfig(settle_after=None)
-    return TrackerConfig()
 
 
 def pss_filter_config(case: CaseSpec) -> FilterConfig:
@@ -90,10 +73,7 @@ def pss_perception(
             camera = builder.AddNamedSystem(
                 "rgbd_camera", RgbdCamera(model=ctx.model, objects=objects)
             )
-            tracker = builder.AddNamedSystem(
-                "object_tracker",
-                ObjectTracker(objects=objects, config=pss_tracker_config(ctx.case)),
-            )
+            tracker = builder.AddNamedSystem("object_tracker", ObjectTracker(objects=objects))
         predictor = builder.AddNamedSystem(
             "event_predictor",
             EventPredictor(

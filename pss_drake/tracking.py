@@ -344,7 +344,8 @@ def _settled(old: ObjectTrack, detections: Detections, i: int, config: TrackerCo
     A sphere (or an object not known not to be one) never settles: partial views of a ball,
     fitted to its radius, stayed within it for 0.5 s while the ball rolled 0.4 m (replayed
     calibration trajectory 169, the stack's target knocked off). Nor does an object seen
-    higher up: a fixture hanging from one support may swing within its reach."""
+    higher up: a fixture hanging from one support swings within its reach (in the recalibration
+    that settled it too, the ceiling panel's still row's sigma rose from 0.05 to 0.14 m)."""
     if config.settle_after is None or not detections.seen[i] or old.times.size == 0:
         return False
     if detections.spheres is None or bool(detections.spheres[i]):
