@@ -36,12 +36,7 @@ body. Such a detection moves a track only when it lies beyond the object's circu
 (:attr:`Detections.reach`) from the latest sample, i.e. when the object has surely moved;
 otherwise it is treated like a miss. Without this, the last biased view of a block passed at
 1 m, or of a panel lying at the bottom of the image, stayed the object's belief for the rest
-of the episode (0.2-0.6 m off in calibration pilots). Such views of a box still tell that it
-stayed within reach of its latest sample: after :attr:`TrackerConfig.settle_after` s of them
-the track's velocity of a box seen low (on the floor or on debris) is zero (the object is at
-rest where it was last measured). Without this,
-a block that fell within the close range kept the velocity of its fall, and was taken for an
-object lost from view while moving (a 3 m disk in front of the robot, to the horizon).
+of the episode (0.2-0.6 m off in calibration pilots).
 
 When it does move the track, the sample is not the visible part's centroid either: the view
 only says that the centre lies within ``reach`` of every visible point, a disk in the plane
@@ -84,11 +79,6 @@ class TrackerConfig:
     """A detection whose centroid is nearer the camera than this [m] is *partial* like a
     cut-off one (:attr:`Detections.partial`): seen from close by, the perspective view of
     the near faces biases the centroid by up to ~0.25 m (measured on the stack blocks)."""
-    settle_after: float | None = 0.5
-    """A box seen only in partial views within reach of its track's latest sample
-    (:func:`_partial_view_only`) for this long after that sample is at rest: its track's
-    velocity becomes zero, s (None: the velocity fitted before stays). Spheres roll on, and
-    an object seen higher above the floor than its diameter may hang and swing."""
 
 
 @dataclass(frozen=True)
@@ -150,8 +140,7 @@ class Detections:
     silhouette touches the image border (part of the object is out of view) or the object
     is within :attr:`TrackerConfig.close_range`; ``reach`` (n,) m: how far such a centroid may
     lie from the centre (the visible surface is part of the body: half its
-    :attr:`ShapePrior.diameter`); ``spheres`` (n,) bool: which objects are spheres (None:
-    not known).
+    :attr:`ShapePrior.diameter`).
     """
 
     time: float
@@ -162,7 +151,6 @@ class Detections:
     pixels: np.ndarray
     partial: np.ndarray | None = None
     reach: np.ndarray | None = None
-    spheres: np.ndarray | None = None
 
 
 def measure(
@@ -182,14 +170,11 @@ def measure(
     border = (rows == 0) | (rows == h - 1) | (cols == 0) | (cols == w - 1)
     truncated = np.bincount(labels, weights=border, minlength=n)[:n] > 0
     reach = np.array([0.5 * p.diameter for p in priors], dtype=float)
-    spheres = np.array([p.sphere_radius > 0.0 for p in priors], dtype=bool)
     centroids = np.full((n, 3), np.nan)
     extents = np.full((n, 3), np.nan)
     areas = np.zeros(n)
     if not seen.any():
-        return Detections(
-            frame.time, seen, centroids, extents, areas, pixels, truncated, reach, spheres
-        )
+        return Detections(frame.time, seen, centroids, extents, areas, pixels, truncated, reach)
     points = back_project(depth, K, X_WC, rows, cols)
     z = depth[rows, cols].astype(float)
     ray_x = (cols - K[0, 2]) / K[0, 0]
@@ -220,7 +205,7 @@ def measure(
         centroids[i] = surface
     near = np.linalg.norm(centroids - p_WC, axis=1) < config.close_range  # NaN: False
     partial = truncated | near
-    return Detections(frame.time, seen, centroids, extents, areas, pixels, partial, reach, spheres)
+    return Detections(frame.time, seen, centroids, extents, areas, pixels, partial, reach)
 
 
 def fit_sphere_centre(
@@ -335,26 +320,6 @@ def _partial_sample(old: ObjectTrack, detections: Detections, i: int) -> np.ndar
     return sample
 
 
-def _settled(old: ObjectTrack, detections: Detections, i: int, config: TrackerConfig) -> bool:
-    """Whether object ``i``, a box seen in partial views within reach of its track's latest
-    sample (:func:`_partial_view_only`), has stayed there :attr:`TrackerConfig.settle_after`
-    s, and is seen low enough to lie on the floor or on debris (the view's centroid no
-    higher than the body's :attr:`ShapePrior.diameter` above the floor, ``2 reach``).
-
-    A sphere (or an object not known not to be one) never settles: partial views of a ball,
-    fitted to its radius, stayed within it for 0.5 s while the ball rolled 0.4 m (replayed
-    calibration trajectory 169, the stack's target knocked off). Nor does an object seen
-    higher up: a fixture hanging from one support swings within its reach (in the recalibration
-    that settled it too, the ceiling panel's still row's sigma rose from 0.05 to 0.14 m)."""
-    if config.settle_after is None or not detections.seen[i] or old.times.size == 0:
-        return False
-    if detections.spheres is None or bool(detections.spheres[i]):
-        return False
-    if float(detections.centroids[i][2]) > 2.0 * float(detections.reach[i]):
-        return False
-    return float(detections.time) - float(old.times[-1]) >= config.settle_after - 1e-9
-
-
 def update_tracks(
     tracks: Tracks, detections: Detections, config: TrackerConfig | None = None
 ) -> Tracks:
@@ -378,16 +343,13 @@ def update_tracks(
     updated = []
     for i, old in enumerate(tracks.tracks):
         if _partial_view_only(old, detections, i):
-            velocity = old.velocity
-            if _settled(old, detections, i, config):
-                velocity = np.zeros(3)
             updated.append(
                 ObjectTrack(
                     old.object_id,
                     old.times,
                     old.centroids,
                     old.extent,
-                    velocity,
+                    old.velocity,
                     seen=False,
                     last_seen=old.last_seen,
                 )

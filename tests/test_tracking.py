@@ -336,12 +336,9 @@ def test_cut_off_and_close_views_are_partial(world):
     # The reach: the radius of the ball about the centre that holds the whole object.
     assert whole.reach[BOX] == pytest.approx(np.linalg.norm(BOX_HALF))
     assert whole.reach[BALL] == pytest.approx(BALL_RADIUS)
-    # Which objects are spheres (they roll on; only boxes settle), in every frame.
-    assert whole.spheres[BALL] and not whole.spheres[BOX]
-    assert cut.spheres.tolist() == whole.spheres.tolist()
 
 
-def _one(t, centroid, partial, sphere=False):
+def _one(t, centroid, partial):
     return Detections(
         time=t,
         seen=np.array([True]),
@@ -351,7 +348,6 @@ def _one(t, centroid, partial, sphere=False):
         pixels=np.array([50]),
         partial=np.array([partial]),
         reach=np.array([0.25]),
-        spheres=np.array([sphere]),
     )
 
 
@@ -370,54 +366,6 @@ def test_a_partial_view_moves_a_track_only_beyond_its_reach():
     assert first.get("a").seen
     whole = update_tracks(tracks, _one(0.05, [1.01, 0.0, 0.2], partial=False)).get("a")
     assert whole.seen and whole.times.tolist() == [0.0, 0.05]
-
-
-def test_an_object_seen_only_in_partial_views_within_reach_settles():
-    # Two whole views 0.1 s apart: moving at 1 m/s along x (a block seen as it fell).
-    tracks = initial_tracks(["a"])
-    for t, x in ((0.0, 1.0), (0.1, 1.1)):
-        tracks = update_tracks(tracks, _one(t, [x, 0.0, 0.2], partial=False))
-    np.testing.assert_allclose(tracks.get("a").velocity, [1.0, 0.0, 0.0])
-    # Then seen only close by, within reach of that sample: the velocity stays while such
-    # views are shorter than settle_after (0.5 s) after it ...
-    for t in (0.15, 0.25, 0.35, 0.45, 0.55):
-        tracks = update_tracks(tracks, _one(t, [1.2, 0.0, 0.2], partial=True))
-        np.testing.assert_allclose(tracks.get("a").velocity, [1.0, 0.0, 0.0])
-    # ... and is zero from then on; the track keeps its samples and stays unseen.
-    settled = update_tracks(tracks, _one(0.6, [1.2, 0.0, 0.2], partial=True)).get("a")
-    np.testing.assert_array_equal(settled.velocity, np.zeros(3))
-    assert not settled.seen and settled.times.tolist() == [0.0, 0.1] and settled.last_seen == 0.1
-    # A miss is no such view: the object may have gone anywhere, the velocity stays.
-    missed = Detections(
-        time=0.6,
-        seen=np.array([False]),
-        centroids=np.full((1, 3), np.nan),
-        extents=np.full((1, 3), np.nan),
-        areas=np.zeros(1),
-        pixels=np.array([0]),
-        partial=np.array([False]),
-        reach=np.array([0.25]),
-        spheres=np.array([False]),
-    )
-    np.testing.assert_allclose(update_tracks(tracks, missed).get("a").velocity, [1.0, 0.0, 0.0])
-    # A sphere rolls on: its partial views settle nothing, nor do views of unknown shape.
-    ball = update_tracks(tracks, _one(0.6, [1.2, 0.0, 0.2], partial=True, sphere=True))
-    np.testing.assert_allclose(ball.get("a").velocity, [1.0, 0.0, 0.0])
-    unknown = dataclasses.replace(_one(0.6, [1.2, 0.0, 0.2], partial=True), spheres=None)
-    np.testing.assert_allclose(update_tracks(tracks, unknown).get("a").velocity, [1.0, 0.0, 0.0])
-    # Nor does a box seen higher above the floor than its diameter (0.5 m): a fixture
-    # hanging from one support swings within its reach.
-    high = initial_tracks(["a"])
-    for t, x in ((0.0, 1.0), (0.1, 1.1)):
-        high = update_tracks(high, _one(t, [x, 0.0, 2.0], partial=False))
-    for t in (0.15, 0.35, 0.55, 0.6):
-        high = update_tracks(high, _one(t, [1.2, 0.0, 2.0], partial=True))
-    np.testing.assert_allclose(high.get("a").velocity, [1.0, 0.0, 0.0])
-    # Switched off, the fitted velocity stays.
-    kept = update_tracks(
-        tracks, _one(0.6, [1.2, 0.0, 0.2], partial=True), TrackerConfig(settle_after=None)
-    )
-    np.testing.assert_allclose(kept.get("a").velocity, [1.0, 0.0, 0.0])
 
 
 def test_a_partial_view_that_moves_a_track_gives_the_nearest_centre_it_allows():

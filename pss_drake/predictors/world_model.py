@@ -289,8 +289,7 @@ class RolloutConfig:
     toward a ball took the strike on its narrow end and did not tip."""
     lost: bool = True
     """A box last seen moving more than ``motion.carry_on`` s before ``t_k`` (out of view,
-    or seen only in partial views since, for less than the tracker's ``settle_after``, which
-    then zeroes its velocity) is taken to have come to rest where the carry-on
+    or seen only in partial views since) is taken to have come to rest where the carry-on
     left it: dropped onto the support below, lying on its largest face, and answered
     ``uncertain``. Its velocity was fitted mid-fall or mid-tumble, and boxes stop within a
     second of landing; restarted with that velocity at every later ``t_k``, a fallen block
