@@ -87,8 +87,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=MIN_SUPPORT,
         metavar="N",
-        help=f"a sigma row with entries from fewer than N training trajectories also takes its"
-        f" event class's sigma where larger (default {MIN_SUPPORT}; 0: only empty rows do)",
+        help="a sigma row with entries from fewer than N training trajectories also takes its"
+        f" event class's sigma where larger (default {MIN_SUPPORT}: only empty rows do)",
     )
     parser.add_argument(
         "--quantile",

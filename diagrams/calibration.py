@@ -82,9 +82,13 @@ FORMAT_WITH_STALE = 4
 STALE_IN_FORMAT_4 = 4
 """The class index of ``stale`` in a format-4 trajectory."""
 CASES_PER_SCENARIO = 10
-MIN_SUPPORT = 10
-"""A sigma row with entries from fewer training trajectories than this (of 60 per scenario)
-also takes its event class's sigma where larger (:func:`calibration_from_runs`)."""
+MIN_SUPPORT = 0
+"""By default only a sigma row without any training entry takes its event class's sigma: the
+shipped calibration was made so. ``--min-support 10`` (a row with entries from fewer than 10
+of a scenario's 60 training trajectories also takes it where larger) was measured on the
+recalibration of 2026-12-21 with the tracker's settling rule (not shipped): q_hat 1.56 -> 1.41,
+but the stack's sparse lost block rows took the target's lost sigma (3.6 m), the class's
+largest (:func:`calibration_from_runs`)."""
 
 
 @dataclass(frozen=True)

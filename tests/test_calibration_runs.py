@@ -216,7 +216,7 @@ def test_calibrate_command_end_to_end(tmp_path, capsys):
         calibration=None,
         class_split=False,
         sigma="index",
-        min_support=0,
+        min_support=10,
         quantile="part",
         resplits=0,
         json=True,
@@ -260,7 +260,7 @@ def test_calibrate_command_end_to_end(tmp_path, capsys):
     assert broken.settings["sigma_pooling"] == "row" and broken.settings["class_split"]
     assert broken.settings["sigma_min_support"] == MIN_SUPPORT
     assert f"--min-support {MIN_SUPPORT}" in broken.settings["command"]
-    assert cal.settings["sigma_min_support"] == 0  # what the command was given
+    assert cal.settings["sigma_min_support"] == 10  # what the command was given
     assert broken.part("stack").index_set.object_ids[:2] == ("block0@still", "block0@moving")
     # The paper's normaliser: per object, per index entry.
     paper = calibration_from_runs(
