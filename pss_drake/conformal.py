@@ -650,7 +650,8 @@ def sigma_table(
     inside = _in_set(mask, errors.shape[1:]) if mask is not None else None
     errors = _as_index_array(errors, errors.shape[1:], "train_errors")
     finite = np.isfinite(errors)
-    sparse = row_support(errors, mask) < min_support
+    support = row_support(errors, mask)
+    sparse = (support > 0) & (support < min_support)  # an empty row is not sparse
     seen = finite.any(axis=0)
     if inside is None and not np.all(seen):
         n_bad = int(np.count_nonzero(~seen))
@@ -672,7 +673,6 @@ def sigma_table(
         empty_rows = ~np.isfinite(largest)
         stand_in = _stand_in_rows(empty_rows, groups, sparse)
         largest = _widen_rows(largest, empty_rows | sparse, stand_in)
-        sparse = sparse & ~empty_rows
         shape = (errors.shape[1],) + (1,) * (errors.ndim - 2)
         if pooling in ("observation", "lead") and errors.ndim != 4:
             raise CalibrationError(
