@@ -69,6 +69,7 @@ from pss_drake.motion import (
     MotionConfig,
     disk_nodes,
     forecast,
+    glimpsed_at_rest,
     latest_sample,
     native_future_times,
     sample_age,
@@ -94,10 +95,11 @@ The nodes next to a disk node carry real disks (:func:`~pss_drake.motion.disk_no
 interpolated disk only moves towards the parked centre while the object is high."""
 CALIBRATION_SCHEMA = "pss-drake-calibration"
 """The ``schema`` field of a calibration file."""
-CALIBRATION_VERSION = 6
+CALIBRATION_VERSION = 7
 """The version of the calibration file layout this code reads and writes (3: the event
 class ``doubtful``, and the ``quantile``: joint or per part; 4: the event class
-``grounded``; 5: the event class ``lost``; 6: the event class ``away``)."""
+``grounded``; 5: the event class ``lost``; 6: the event class ``away``; 7: the event class
+``glimpsed``)."""
 _INF = "inf"
 """+∞ in a calibration file (JSON has no infinity)."""
 SHIPPED_CALIBRATION = "calibration.json"
@@ -479,14 +481,9 @@ def _lost(track, t_k: float) -> bool:
 
 
 def _glimpsed(track, t_k: float) -> bool:
-    """Whether ``track`` has a glimpse (``ObjectTrack.glimpses``) by ``t_k`` more than
-    :data:`LOST_AGE` after its latest sample by ``t_k``."""
-    i = latest_sample(track, t_k)
-    if i < 0:
-        return False
-    glimpses = np.asarray(track.glimpses, dtype=float)
-    after = float(np.asarray(track.times)[i]) + LOST_AGE + 1e-9
-    return bool(np.any((glimpses > after) & (glimpses <= t_k + TIME_TOLERANCE)))
+    """Whether ``track`` was glimpsed at rest more than :data:`LOST_AGE` after its latest sample
+    (:func:`~pss_drake.motion.glimpsed_at_rest`)."""
+    return glimpsed_at_rest(track, t_k, LOST_AGE)
 
 
 def class_key(object_id: str, event_class: str) -> str:

@@ -317,6 +317,18 @@ def sample_age(track: ObjectTrack, t_k: float) -> float:
     return max(0.0, float(t_k - float(np.asarray(track.times)[i]))) if i >= 0 else 0.0
 
 
+def glimpsed_at_rest(track: ObjectTrack, t_k: float, after: float) -> bool:
+    """Whether ``track`` was glimpsed (``ObjectTrack.glimpses``: a view within the object's
+    circumradius of its latest sample, taken for no sample) by ``t_k`` more than ``after`` s
+    after its latest sample by ``t_k``: it had stopped about there."""
+    i = latest_sample(track, t_k)
+    if i < 0:
+        return False
+    glimpses = np.asarray(track.glimpses, dtype=float)
+    later = float(np.asarray(track.times)[i]) + after + 1e-9
+    return bool(np.any((glimpses > later) & (glimpses <= t_k + 1e-6)))
+
+
 def resting_height(obj: SceneObject) -> float | None:
     """The lowest height of ``obj``'s centre above the floor when it rests there [m]: half a
     box's smallest extent (lying on its largest face), a sphere's radius; None for a shape
