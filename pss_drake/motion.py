@@ -360,19 +360,26 @@ def reference_centre(
     t_k: float,
     obj: SceneObject | None = None,
     config: MotionConfig = MotionConfig(),
+    hold_glimpsed: bool = False,
 ) -> np.ndarray | None:
     """Where the object is taken to be at ``t_k`` (3,): :func:`centre_at` carried on at the
     track's planar velocity for ``min(age, carry_on)`` s, or the whole age for a sphere on the
     floor with ``roll_on`` (see the module docstring); an object never seen is where the
-    inventory placed it (:attr:`~pss_drake.scenarios.base.SceneObject.placed`); a box glimpsed
-    at rest (:func:`glimpsed_at_rest` more than ``carry_on`` after its latest sample) is not
-    carried on. None as :func:`centre_at` otherwise."""
+    inventory placed it (:attr:`~pss_drake.scenarios.base.SceneObject.placed`); with
+    ``hold_glimpsed`` (a displacement forecast's origin), a box glimpsed at rest
+    (:func:`glimpsed_at_rest` more than ``carry_on`` after its latest sample) is not carried
+    on. None as :func:`centre_at` otherwise."""
     center = centre_at(track, t_k, config.max_track_age)
     if center is None:
         if np.asarray(track.times).size == 0 and obj is not None and obj.placed is not None:
             return np.array(obj.placed, dtype=float)  # not seen yet: where it was placed
         return None
-    if obj is not None and obj.shape == "box" and glimpsed_at_rest(track, t_k, config.carry_on):
+    if (
+        hold_glimpsed
+        and obj is not None
+        and obj.shape == "box"
+        and glimpsed_at_rest(track, t_k, config.carry_on)
+    ):
         return center
     age = sample_age(track, t_k)
     velocity = np.asarray(track.velocity, dtype=float)
@@ -464,7 +471,8 @@ def forecast(
             track = tracks.get(obj.object_id)
         except KeyError as missing:
             raise ForecastError(f"no event or track for object {missing}") from None
-        center = reference_centre(track, t_k, obj, config)
+        held = event.mechanism == DISPLACEMENT
+        center = reference_centre(track, t_k, obj, config, hold_glimpsed=held)
         if center is None:
             times = np.asarray(track.times, dtype=float)
             span = f"[{times[0]}, {times[-1]}] s" if times.size else "no samples"

@@ -843,7 +843,13 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
     # Where the forecast will start each object (the tracked centre carried on to t_k).
     seen = np.array(
         [
-            reference_centre(request.tracks.get(obj.object_id), request.t_k, obj, cfg.motion)
+            reference_centre(
+                request.tracks.get(obj.object_id),
+                request.t_k,
+                obj,
+                cfg.motion,
+                hold_glimpsed=cfg.hold_glimpsed,
+            )
             for obj in inventory
         ]
     )
