@@ -63,22 +63,19 @@ from .pss import pss_perception
 
 BLOCK = 30
 """Trajectories per seed: ten cases of each of the three scenarios."""
-TRAJECTORY_FORMAT = 11
+TRAJECTORY_FORMAT = 9
 """Layout of a saved trajectory: 2 adds the event class of every answer, 3 the class
 ``unseen`` (an answer for an object not measured yet), 5 the class ``doubtful``, 6 the class
 ``grounded``, 7 the class ``lost``, 8 the class ``away``
 (:func:`~pss_drake.conformal.answer_class`); 9 the world model's landing rule
 (:attr:`~pss_drake.predictors.world_model.RolloutConfig.landing`: the same layout, other
-answers); 10 the class ``glimpsed`` (a lost object seen about where it was last measured);
-11 the world model's held glimpsed boxes
-(:attr:`~pss_drake.predictors.world_model.RolloutConfig.hold_glimpsed`: other answers).
-Format 4 also had a class ``stale`` (a still answer of an object last measured
+answers). Format 4 also had a class ``stale`` (a still answer of an object last measured
 more than 0.5 s before), a part of ``still``: such a file is read as format 5, its stale
-answers as still (:data:`STALE_IN_FORMAT_4`). A ceiling trajectory of format 4 to 10 is read
-as format 11: only displacement forecasts (stack and dominoes) can be grounded, lost,
-glimpsed or away, or land, so its classes and answers are the same
-(:data:`CEILING_FORMATS`); a route-scene one is refused."""
-CEILING_FORMATS = (4, 5, 6, 7, 8, 9, 10)
+answers as still (:data:`STALE_IN_FORMAT_4`). A ceiling trajectory of format 4 to 8 is read
+as format 9: only displacement forecasts (stack and dominoes) can be grounded, lost or away,
+or land, so its classes and answers are the same (:data:`CEILING_FORMATS`); a route-scene
+one is refused."""
+CEILING_FORMATS = (4, 5, 6, 7, 8)
 """Earlier layouts still read for ceiling trajectories."""
 FORMAT_WITH_STALE = 4
 """The earlier layout still read: its class ``stale`` is read as still."""
@@ -219,7 +216,7 @@ def load_trajectory(path: Path) -> tuple[np.ndarray | None, np.ndarray | None, d
     """``(errors, classes, meta)`` of a saved trajectory (arrays None for a failed one); a
     format-4 file's stale answers are still (:data:`TRAJECTORY_FORMAT`). Raises
     ``ValueError`` for a file of another format (older ones lack event classes, or some of
-    them), or a stack or dominoes file older than format 11."""
+    them), or a stack or dominoes file older than format 9."""
     with np.load(path) as f:
         meta = json.loads(str(f["meta"]))
         readable = meta.get("format") == TRAJECTORY_FORMAT or (

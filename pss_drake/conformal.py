@@ -69,7 +69,6 @@ from pss_drake.motion import (
     MotionConfig,
     disk_nodes,
     forecast,
-    glimpsed_at_rest,
     latest_sample,
     native_future_times,
     sample_age,
@@ -95,17 +94,16 @@ The nodes next to a disk node carry real disks (:func:`~pss_drake.motion.disk_no
 interpolated disk only moves towards the parked centre while the object is high."""
 CALIBRATION_SCHEMA = "pss-drake-calibration"
 """The ``schema`` field of a calibration file."""
-CALIBRATION_VERSION = 7
+CALIBRATION_VERSION = 6
 """The version of the calibration file layout this code reads and writes (3: the event
 class ``doubtful``, and the ``quantile``: joint or per part; 4: the event class
-``grounded``; 5: the event class ``lost``; 6: the event class ``away``; 7: the event class
-``glimpsed``)."""
+``grounded``; 5: the event class ``lost``; 6: the event class ``away``)."""
 _INF = "inf"
 """+∞ in a calibration file (JSON has no infinity)."""
 SHIPPED_CALIBRATION = "calibration.json"
 """The calibration the ``pss`` method uses, package data of :mod:`pss_drake.models`, made by
 ``pss-drake calibrate --out models/calibration.json``."""
-EVENT_CLASSES = ("still", "moving", "unseen", "doubtful", "grounded", "lost", "away", "glimpsed")
+EVENT_CLASSES = ("still", "moving", "unseen", "doubtful", "grounded", "lost", "away")
 """What an answer says of an object, and whether what it was made from accounts for it
 (:func:`event_class`, :func:`answer_class`); a class-split index set keeps one sigma row per
 object and class (:func:`class_key`)."""
@@ -412,16 +410,7 @@ def answer_class(
     displacement forecast of an object last seen moving (at :data:`LOST_SPEED` or more) more
     than :data:`LOST_AGE` before ``t_k`` is ``"lost"``, whatever it says: where the object
     went since is only assumed (the world model takes a box to have come to rest where it
-    landed, and a ball to roll on). A lost object glimpsed near its latest sample more than
-    :data:`LOST_AGE` after it and by ``t_k`` (``ObjectTrack.glimpses``: partial views within
-    its circumradius, which the tracker takes for no samples) is ``"glimpsed"``: it had
-    stopped about there, which the forecast does not know.
-
-    The glimpsed row keeps a block that fell and lies 1.2 m ahead of the robot, seen whole
-    but from closer than the tracker's close range (so no sample), apart from blocks lost
-    mid-fall and never seen again: in ``stack_06`` pose 0 such a block kept its fall's
-    0.9 m/s and the lost row's 2.85 m radius about where it lay to the horizon, covering the
-    goal. The class changes no answer, only the row its errors are normalised by.
+    landed, and a ball to roll on).
 
     The lost row keeps a domino that toppled across the route and was lost from view as it
     landed, answered lying where it landed, apart from the standing dominoes of its row that
@@ -458,7 +447,7 @@ def answer_class(
         if away and latest >= 1:
             return "away"
         if _lost(track, t_k):
-            return "glimpsed" if _glimpsed(track, t_k) else "lost"
+            return "lost"
     if label != "still":
         return label
     if event.attachment_state not in CONFIDENT_STATES or any(
@@ -478,12 +467,6 @@ def _lost(track, t_k: float) -> bool:
     velocity = np.asarray(track.velocity, dtype=float)
     moving = bool(np.all(np.isfinite(velocity))) and float(np.linalg.norm(velocity)) >= LOST_SPEED
     return moving and sample_age(track, t_k) > LOST_AGE + 1e-9
-
-
-def _glimpsed(track, t_k: float) -> bool:
-    """Whether ``track`` was glimpsed at rest more than :data:`LOST_AGE` after its latest sample
-    (:func:`~pss_drake.motion.glimpsed_at_rest`)."""
-    return glimpsed_at_rest(track, t_k, LOST_AGE)
 
 
 def class_key(object_id: str, event_class: str) -> str:

@@ -96,9 +96,6 @@ class ObjectTrack:
     ``extent`` (3,) m: measured size; ``velocity`` (3,) m/s: least-squares fit over the
     window; ``seen``: whether the object was detected in the latest frame; ``last_seen``:
     time of the latest detection (NaN if never). A missed detection is not an absent object.
-    ``glimpses`` (m,) s: the times of the views since the latest sample that the tracker did
-    not take as samples (partial views within the object's circumradius of that sample: it
-    was still about there then), oldest first.
     """
 
     object_id: str
@@ -108,7 +105,6 @@ class ObjectTrack:
     velocity: np.ndarray
     seen: bool
     last_seen: float
-    glimpses: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def centroid(self) -> np.ndarray:

@@ -317,18 +317,6 @@ def sample_age(track: ObjectTrack, t_k: float) -> float:
     return max(0.0, float(t_k - float(np.asarray(track.times)[i]))) if i >= 0 else 0.0
 
 
-def glimpsed_at_rest(track: ObjectTrack, t_k: float, after: float) -> bool:
-    """Whether ``track`` was glimpsed (``ObjectTrack.glimpses``: a view within the object's
-    circumradius of its latest sample, taken for no sample) by ``t_k`` more than ``after`` s
-    after its latest sample by ``t_k``: it had stopped about there."""
-    i = latest_sample(track, t_k)
-    if i < 0:
-        return False
-    glimpses = np.asarray(track.glimpses, dtype=float)
-    later = float(np.asarray(track.times)[i]) + after + 1e-9
-    return bool(np.any((glimpses > later) & (glimpses <= t_k + 1e-6)))
-
-
 def resting_height(obj: SceneObject) -> float | None:
     """The lowest height of ``obj``'s centre above the floor when it rests there [m]: half a
     box's smallest extent (lying on its largest face), a sphere's radius; None for a shape
@@ -360,27 +348,17 @@ def reference_centre(
     t_k: float,
     obj: SceneObject | None = None,
     config: MotionConfig = MotionConfig(),
-    hold_glimpsed: bool = False,
 ) -> np.ndarray | None:
     """Where the object is taken to be at ``t_k`` (3,): :func:`centre_at` carried on at the
     track's planar velocity for ``min(age, carry_on)`` s, or the whole age for a sphere on the
     floor with ``roll_on`` (see the module docstring); an object never seen is where the
-    inventory placed it (:attr:`~pss_drake.scenarios.base.SceneObject.placed`); with
-    ``hold_glimpsed`` (a displacement forecast's origin), a box glimpsed at rest
-    (:func:`glimpsed_at_rest` more than ``carry_on`` after its latest sample) is not carried
-    on. None as :func:`centre_at` otherwise."""
+    inventory placed it (:attr:`~pss_drake.scenarios.base.SceneObject.placed`). None as
+    :func:`centre_at` otherwise."""
     center = centre_at(track, t_k, config.max_track_age)
     if center is None:
         if np.asarray(track.times).size == 0 and obj is not None and obj.placed is not None:
             return np.array(obj.placed, dtype=float)  # not seen yet: where it was placed
         return None
-    if (
-        hold_glimpsed
-        and obj is not None
-        and obj.shape == "box"
-        and glimpsed_at_rest(track, t_k, config.carry_on)
-    ):
-        return center
     age = sample_age(track, t_k)
     velocity = np.asarray(track.velocity, dtype=float)
     if age == 0.0 or velocity.shape != (3,) or not np.all(np.isfinite(velocity)):
@@ -471,8 +449,7 @@ def forecast(
             track = tracks.get(obj.object_id)
         except KeyError as missing:
             raise ForecastError(f"no event or track for object {missing}") from None
-        held = event.mechanism == DISPLACEMENT
-        center = reference_centre(track, t_k, obj, config, hold_glimpsed=held)
+        center = reference_centre(track, t_k, obj, config)
         if center is None:
             times = np.asarray(track.times, dtype=float)
             span = f"[{times[0]}, {times[-1]}] s" if times.size else "no samples"

@@ -327,10 +327,9 @@ def update_tracks(
 
     A seen object gets the sample ``(time, centroid)`` appended (a partial view's sample is
     :func:`_partial_sample`), samples older than ``history`` before it dropped, its extent
-    replaced and its velocity refitted (no ``glimpses``); an unseen one, or one seen only cut
-    off and not moved (:func:`_partial_view_only`), keeps everything but ``seen`` (False), the
-    latter with the frame's time appended to its ``glimpses``. A frame not newer than ``tracks.t``
-    (or with a NaN time) changes nothing.
+    replaced and its velocity refitted; an unseen one, or one seen only cut off and not moved
+    (:func:`_partial_view_only`), keeps everything but ``seen`` (False). A frame not newer
+    than ``tracks.t`` (or with a NaN time) changes nothing.
     """
     config = config or TrackerConfig()
     t = float(detections.time)
@@ -353,7 +352,6 @@ def update_tracks(
                     old.velocity,
                     seen=False,
                     last_seen=old.last_seen,
-                    glimpses=np.append(old.glimpses, t) if detections.seen[i] else old.glimpses,
                 )
             )
             continue

@@ -685,31 +685,6 @@ def test_a_forecast_of_an_object_last_seen_moving_long_ago_is_lost():
     assert cls(BALL_EVENT, _never_seen("ball")) == "unseen"
 
 
-def test_a_lost_object_glimpsed_where_it_was_last_measured_is_glimpsed():
-    panel, ball = TRACKS.get("panel"), _aged(TRACKS.get("ball"), 1.5)  # moving, lost
-    sample = float(ball.times[-1])
-
-    def cls(glimpses):
-        track = dataclasses.replace(ball, glimpses=np.asarray(glimpses, dtype=float))
-        return answer_class(
-            EventPrediction(T_K, (PANEL_EVENT, BALL_EVENT)), Tracks(T_K, (panel, track)), "ball"
-        )
-
-    assert cls([]) == "lost"
-    # Glimpsed only soon after the sample: it may still have been moving.
-    assert cls([sample + 0.05, sample + LOST_AGE - 0.05]) == "lost"
-    # Glimpsed more than LOST_AGE after it: it had stopped there.
-    assert cls([sample + 0.05, sample + LOST_AGE + 0.1]) == "glimpsed"
-    # A glimpse after t_k (live tracks read later) does not count for an answer made at t_k.
-    assert cls([T_K + 0.2]) == "lost"
-    # A track never lost is not glimpsed, whatever its glimpses.
-    fresh = dataclasses.replace(TRACKS.get("ball"), glimpses=np.array([T_K]))
-    event = answer_class(
-        EventPrediction(T_K, (PANEL_EVENT, BALL_EVENT)), Tracks(T_K, (panel, fresh)), "ball"
-    )
-    assert event == "moving"
-
-
 def test_within_reach_of_the_workspace():
     region = (-1.0, 4.0, 1.0)
     xy = np.array([[0.0, 0.0], [0.0, 1.4], [0.0, -1.4], [-1.4, 0.0], [4.5, 0.0], [2.0, 3.0]])
@@ -793,16 +768,7 @@ def test_split_by_class_files_each_entry_under_its_answer_class():
 def test_a_class_split_calibration_looks_sigma_up_under_the_answer_class():
     keys = class_keys(("panel", "ball"))
     assert keys == tuple(f"{o}@{c}" for o in ("panel", "ball") for c in EVENT_CLASSES)
-    assert EVENT_CLASSES == (
-        "still",
-        "moving",
-        "unseen",
-        "doubtful",
-        "grounded",
-        "lost",
-        "away",
-        "glimpsed",
-    )
+    assert EVENT_CLASSES == ("still", "moving", "unseen", "doubtful", "grounded", "lost", "away")
     row = {c: keys.index(f"ball@{c}") for c in EVENT_CLASSES}
     cal = _calibration(object_ids=keys)
     assert cal.index_set.class_split and not _calibration().index_set.class_split

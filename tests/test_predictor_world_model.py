@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from pss_drake.events import DISPLACEMENT_DT, ObjectTrack, Tracks
-from pss_drake.motion import reference_centre
 from pss_drake.predictors.base import PredictionRequest, Predictor
 from pss_drake.predictors.world_model import (
     ReleasePrior,
@@ -379,38 +378,6 @@ def test_a_box_last_seen_falling_long_ago_has_come_to_rest():
     recent = WorldModelPredictor().predict(_lost_falling_box(t_k=1.3))
     assert recent.event("block").attachment_state == "uncertain"
     assert np.linalg.norm(recent.event("block").displacements[-1, 1:3]) > 0.05
-
-
-def test_a_lost_box_glimpsed_at_rest_is_answered_at_its_latest_sample():
-    # Calibration trajectory 25: a block glimpsed at rest from 4.5 s on was rolled 1.7-2.1 m
-    # by the rollouts of the lost block; glimpsed more than carry_on after its latest
-    # sample, it is answered lying there, and its forecast starts there.
-    lost = _lost_falling_box()
-    track = lost.tracks.get("block")
-    latest = track.centroids[-1]
-    glimpsed_track = dataclasses.replace(track, glimpses=np.array([1.2, 1.8, 2.4]))
-    glimpsed = dataclasses.replace(lost, tracks=Tracks(lost.t_k, (glimpsed_track,)))
-    block = lost.inventory[0]
-    carried = reference_centre(track, lost.t_k, block, hold_glimpsed=True)
-    assert np.linalg.norm(carried[:2] - latest[:2]) > 0.5  # 0.5 s at 1.5 m/s
-    held = reference_centre(glimpsed_track, lost.t_k, block, hold_glimpsed=True)
-    np.testing.assert_array_equal(held, latest)
-    # Only as a displacement forecast's origin (the ceiling's mechanisms keep the carry-on).
-    np.testing.assert_array_equal(reference_centre(glimpsed_track, lost.t_k, block), carried)
-    answer = WorldModelPredictor().predict(glimpsed)
-    assert answer.valid, answer.reason
-    np.testing.assert_array_equal(answer.event("block").displacements[:, 1:], 0.0)
-    assert answer.event("block").attachment_state == "uncertain"
-    # Glimpsed only within carry_on of the sample: it may still have been moving.
-    early = dataclasses.replace(track, glimpses=np.array([1.2, 1.4]))
-    np.testing.assert_array_equal(
-        reference_centre(early, lost.t_k, block, hold_glimpsed=True), carried
-    )
-    # Off, the rollouts place it as before.
-    off = WorldModelConfig(rollout=RolloutConfig(hold_glimpsed=False))
-    unheld = WorldModelPredictor(config=off).predict(glimpsed).event("block")
-    expected = WorldModelPredictor().predict(lost).event("block")
-    np.testing.assert_array_equal(unheld.displacements, expected.displacements)
 
 
 def _toppling_slab():

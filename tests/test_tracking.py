@@ -368,30 +368,6 @@ def test_a_partial_view_moves_a_track_only_beyond_its_reach():
     assert whole.seen and whole.times.tolist() == [0.0, 0.05]
 
 
-def test_views_taken_for_no_sample_are_kept_as_glimpses_until_the_next_sample():
-    tracks = update_tracks(initial_tracks(["a"]), _one(0.0, [1.0, 0.0, 0.2], partial=False))
-    assert tracks.get("a").glimpses.tolist() == []
-    for t in (0.05, 0.1):
-        tracks = update_tracks(tracks, _one(t, [1.2, 0.0, 0.2], partial=True))
-    # A miss is no glimpse.
-    missed = Detections(
-        time=0.15,
-        seen=np.array([False]),
-        centroids=np.full((1, 3), np.nan),
-        extents=np.full((1, 3), np.nan),
-        areas=np.zeros(1),
-        pixels=np.array([0]),
-        partial=np.array([False]),
-        reach=np.array([0.25]),
-    )
-    tracks = update_tracks(tracks, missed)
-    assert tracks.get("a").glimpses.tolist() == [0.05, 0.1]
-    assert tracks.get("a").times.tolist() == [0.0]
-    # A view taken as a sample starts the glimpses afresh.
-    sampled = update_tracks(tracks, _one(0.2, [1.05, 0.0, 0.2], partial=False)).get("a")
-    assert sampled.times.tolist() == [0.0, 0.2] and sampled.glimpses.tolist() == []
-
-
 def test_a_partial_view_that_moves_a_track_gives_the_nearest_centre_it_allows():
     tracks = update_tracks(initial_tracks(["a"]), _one(0.0, [1.0, 0.0, 2.0], partial=False))
 

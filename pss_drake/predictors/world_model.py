@@ -95,7 +95,6 @@ from pss_drake.events import (
 )
 from pss_drake.motion import (
     MotionConfig,
-    glimpsed_at_rest,
     landing_time,
     reference_centre,
     resting_height,
@@ -298,15 +297,6 @@ class RolloutConfig:
     to 7 s). A sphere keeps its velocity (it rolls on): taken at rest, the stack's ball lost
     from view on its way in was answered resting short of the stack it struck (training
     errors of the standing target's still answers rose from 0.07 to 1.9 m)."""
-    hold_glimpsed: bool = True
-    """A lost box glimpsed since within its circumradius of its latest sample, more than
-    ``motion.carry_on`` s after it (``ObjectTrack.glimpses``: views from close by or cut off
-    by the image border, which the tracker takes for no samples), had stopped about there: it
-    is rebuilt at that sample and answered lying there, whatever the rollouts do with it. A
-    block of calibration trajectory 25 (``stack_08``) lay still 0.14 m from its latest sample
-    and was glimpsed from 4.5 s to the horizon, yet the rollouts of the lost block, dropped
-    where the carry-on left it among the others, moved it 1.7-2.1 m: that set the stack's
-    block lost rows (2.08 m)."""
     landing: bool = True
     """A box seen falling at ``t_k`` (tracked downward faster than ``motion.land_speed``, and
     not lost) is taken to come to rest where it lands: carried on at its planar velocity
@@ -752,20 +742,6 @@ def _lost(
     return stale & boxes & ~_at_rest(velocities, cfg) & cfg.lost
 
 
-def _glimpsed(request: PredictionRequest, cfg: RolloutConfig) -> np.ndarray:
-    """Which objects (n,) bool were glimpsed near their latest sample more than
-    ``motion.carry_on`` s after it (:func:`~pss_drake.motion.glimpsed_at_rest`), when
-    :attr:`RolloutConfig.hold_glimpsed` is on."""
-    if not cfg.hold_glimpsed:
-        return np.zeros(len(request.inventory), bool)
-    return np.array(
-        [
-            glimpsed_at_rest(request.tracks.get(o.object_id), request.t_k, cfg.motion.carry_on)
-            for o in request.inventory
-        ]
-    )
-
-
 def _landing(
     inventory: Sequence[SceneObject],
     latest: np.ndarray,
@@ -843,27 +819,18 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
     # Where the forecast will start each object (the tracked centre carried on to t_k).
     seen = np.array(
         [
-            reference_centre(
-                request.tracks.get(obj.object_id),
-                request.t_k,
-                obj,
-                cfg.motion,
-                hold_glimpsed=cfg.hold_glimpsed,
-            )
+            reference_centre(request.tracks.get(obj.object_id), request.t_k, obj, cfg.motion)
             for obj in inventory
         ]
     )
     ages = _ages(request)
     lost = _lost(inventory, ages, velocities, cfg)
     latest = np.array([centre for _, centre in observed], dtype=float)
-    held = lost & _glimpsed(request, cfg)
     landing, landed = _landing(inventory, latest, velocities, lost, cfg)
-    # Come to rest where the carry-on left it, or where the fall ends; a lost box glimpsed
-    # since lies about where it was last measured.
+    # Come to rest where the carry-on left it, or where the fall ends.
     velocities[lost | landing] = 0.0
     start, lag = _lagged_start(ages, seen, latest, velocities, cfg)
     start[landing, :2] = landed[landing, :2]
-    start[held] = latest[held]
     dropped = lost | landing
     centres, quats, half, unmoved = _poses(inventory, start, velocities, cfg, dropped=dropped)
     grounded = _grounded(inventory, centres, half, cfg)
@@ -921,8 +888,6 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
     mean = total / cfg.n_hypotheses
     if not np.all(np.isfinite(mean)):
         raise PredictionFailure("the rollout diverged (non-finite positions)")
-    # A held box is answered lying at its latest sample, whatever the rollouts did with it.
-    mean[:, held] = (latest - seen)[held]
     dt = np.asarray(DISPLACEMENT_DT)
     states = np.where(woken | dropped, "uncertain", np.where(grounded, "grounded", "secure"))
     return [
