@@ -63,7 +63,11 @@ def read_rows(directory: Path) -> list[dict]:
 
 def latest_rows(directory: Path) -> dict[tuple[str, str], dict]:
     """The last row of each configuration key."""
-    return {(r["case_id"], r["method"]): r for r in read_rows(directory)}
+    return _latest(read_rows(directory))
+
+
+def _latest(rows: list[dict]) -> dict[tuple[str, str], dict]:
+    return {(r["case_id"], r["method"]): r for r in rows}
 
 
 def append_row(directory: Path, row: dict) -> None:
@@ -168,6 +172,10 @@ def _ray(pending: list[Configuration], workers: int, address: str | None) -> Ite
             ray.shutdown()
 
 
+class ResultsFolderError(ValueError):
+    """A results folder that cannot take these configurations' rows."""
+
+
 def run_batch(
     configs: list[Configuration],
     out: Path,
@@ -177,12 +185,23 @@ def run_batch(
     ray_address: str | None = None,
     progress: bool = True,
 ) -> dict:
-    """Run every configuration without a finished row; return counts."""
+    """Run every configuration without a finished row; return counts. Raises
+    :class:`ResultsFolderError` if ``out`` holds rows of cases generated from another seed:
+    base case ids repeat across seeds, so those rows would pass for these cases' own."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    rows = read_rows(out)
+    seeds = {c.case.seed for c in configs}
+    held = {r.get("seed") for r in rows} - seeds - {None}
+    if held:
+        raise ResultsFolderError(
+            f"{out} holds rows of cases generated from seed(s) {sorted(held)}, and this"
+            f" run's come from {sorted(seeds)}; base case ids repeat across seeds, so use"
+            " another --out"
+        )
     done = {
         k
-        for k, r in latest_rows(out).items()
+        for k, r in _latest(rows).items()
         if r.get("error") is None and r.get("unavailable") is None
     }
     pending = [c for c in configs if c.key not in done]

@@ -5,7 +5,8 @@ ones instead (scenario ``k`` of :data:`~pss_drake.scenarios.registry.SCENARIOS` 
 ``S + k``, as the committed ones come from
 :data:`~pss_drake.scenarios.registry.CASE_SEED`): a check that a figure, or a change made
 while looking at the committed cases, holds beyond them. Seeds that the calibration streams or
-the world model's prior draw cases from are refused, since those cases are not fresh.
+the world model's prior draw cases from are refused, since those cases are not fresh; a
+results folder of another seed's cases is refused by :func:`~.batch.run_batch`.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from pss_drake.predictors.world_model import PRIOR_SEEDS
 from pss_drake.scenarios.base import CaseSpec
 from pss_drake.scenarios.registry import SCENARIOS, generate_all, load_cases
 
-from .batch import configurations, read_rows, run_batch
+from .batch import ResultsFolderError, configurations, run_batch
 from .methods import METHODS
 
 CALIBRATION_SEED_SPAN = 100
@@ -79,14 +80,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     cases = benchmark_cases(args.case_seed)
-    seeds = {c.seed for c in cases}
-    held = {row.get("seed") for row in read_rows(args.out)} - seeds - {None}
-    if held:
-        raise SystemExit(
-            f"{args.out} holds rows of cases generated from seed(s) {sorted(held)}, and this"
-            f" run's come from {sorted(seeds)}; base case ids repeat across seeds, so use"
-            " another --out"
-        )
     if args.cases:
         wanted = set(args.cases)
         cases = [c for c in cases if c.case_id in wanted or c.scenario in wanted]
@@ -95,13 +88,16 @@ def main(args: argparse.Namespace) -> int:
             raise SystemExit(f"unknown cases: {sorted(unknown)} (see `pss-drake cases`)")
     configs = configurations(cases, args.methods, poses=args.poses)
     start = time.perf_counter()
-    counts = run_batch(
-        configs,
-        args.out,
-        workers=args.workers,
-        executor=args.executor,
-        ray_address=args.ray_address,
-    )
+    try:
+        counts = run_batch(
+            configs,
+            args.out,
+            workers=args.workers,
+            executor=args.executor,
+            ray_address=args.ray_address,
+        )
+    except ResultsFolderError as error:
+        raise SystemExit(str(error)) from None
     wall = time.perf_counter() - start
     print(
         f"{counts['ran']} episodes run ({counts['skipped']} already done,"

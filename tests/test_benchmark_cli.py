@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from pss_drake.diagrams import benchmark_cli
+from pss_drake.diagrams import batch, benchmark_cli
 from pss_drake.diagrams.batch import RESULTS_FILE
 from pss_drake.scenarios import registry
 
@@ -54,7 +54,8 @@ def test_a_folder_of_other_seeds_cases_is_not_resumed(tmp_path, monkeypatch):
     row = {"case_id": "stack_00_p0", "method": "pss", "seed": 5001, "error": None}
     (tmp_path / RESULTS_FILE).write_text(json.dumps(row) + "\n")
     ran = []
-    monkeypatch.setattr(benchmark_cli, "run_batch", lambda *a, **k: ran.append(1))
+    monkeypatch.setattr(batch, "run_configuration", lambda config: ran.append(config))
     with pytest.raises(SystemExit, match=r"seed\(s\) \[5001\].*another --out"):
         benchmark_cli.main(_args(tmp_path, "--methods", "pss", "--cases", "stack_00"))
     assert not ran
+    assert (tmp_path / RESULTS_FILE).read_text() == json.dumps(row) + "\n"
