@@ -17,6 +17,7 @@ from pss_drake.conformal import (
     N_CAL,
     QUANTILES,
     SIGMA_POOLINGS,
+    CalibrationError,
     load_calibration,
     save_calibration,
 )
@@ -31,6 +32,7 @@ from .calibration import (
     resplit_coverage,
     trajectory_path,
 )
+from .calibration_explain import explain_calibration, explanation_dict, format_explanation
 
 N_TRAIN = 180
 """Training trajectories (sigma) by default: 60 per scenario. With 30, rows that no training
@@ -106,6 +108,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         " (sigma fixed), recalibrate q_hat on each shuffle's first N_cal and report the spread"
         " of the others' coverage",
     )
+    parser.add_argument(
+        "--explain",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also name the trajectories that set each scenario's N largest sigma rows and"
+        " its N largest calibration scores (needs the calibration's trajectories in --dir)",
+    )
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
 
 
@@ -141,9 +151,23 @@ def _coverage_dict(c) -> dict:
     }
 
 
+def _explanation(args: argparse.Namespace, calibration):
+    try:
+        return explain_calibration(args.dir, calibration, top=args.explain)
+    except FileNotFoundError as error:
+        raise SystemExit(
+            f"pss-drake calibrate --explain: {error.filename} is missing; the report reads the"
+            f" calibration's training and calibration trajectories from {args.dir}"
+        ) from None
+    except CalibrationError as error:
+        raise SystemExit(f"pss-drake calibrate --explain: {error}") from None
+
+
 def main(args: argparse.Namespace) -> int:
     if args.resplits < 0 or (args.resplits and not args.coverage):
         raise SystemExit("pss-drake calibrate: --resplits K needs --coverage and K >= 0")
+    if args.explain < 0:
+        raise SystemExit("pss-drake calibrate: --explain N needs N >= 0")
     n_fit = args.n_train + args.n_cal
     test = range(n_fit, n_fit + args.n_test)
     indices = list(range(0 if args.calibration is None else n_fit, n_fit))
@@ -203,6 +227,9 @@ def main(args: argparse.Namespace) -> int:
                 "p95": hi,
                 "below_target": resplit.below_target,
             }
+    explanation = _explanation(args, calibration) if args.explain else None
+    if explanation is not None:
+        figures["explanation"] = explanation_dict(explanation)
     if args.json:
         print(json.dumps(figures, indent=2))
         return 0
@@ -240,4 +267,6 @@ def main(args: argparse.Namespace) -> int:
             f"{r['n_test']} held out): mean {r['mean']:.3f}, 5-95 % {r['p05']:.3f}-"
             f"{r['p95']:.3f}, below {1 - calibration.delta:.2f} in {100 * r['below_target']:.0f} %"
         )
+    if explanation is not None:
+        print(format_explanation(explanation, top_rows=args.explain))
     return 0

@@ -219,6 +219,7 @@ def test_calibrate_command_end_to_end(tmp_path, capsys):
         min_support=10,
         quantile="part",
         resplits=0,
+        explain=0,
         json=True,
     )
     assert calibrate_cli.main(args) == 0
@@ -355,3 +356,74 @@ def test_resplit_coverage_is_the_rank_bound_on_average(tmp_path, capsys):
     assert spread["p05"] <= spread["mean"] <= spread["p95"]
     with pytest.raises(SystemExit, match="--coverage"):
         calibrate_cli.main(parser.parse_args([*argv, "--resplits", "5"]))
+
+
+def test_explain_names_the_trajectories_behind_sigma_rows_and_the_largest_scores(tmp_path, capsys):
+    from pss_drake.diagrams import calibrate_cli
+    from pss_drake.diagrams.calibration import calibration_from_runs, save_trajectory
+    from pss_drake.diagrams.calibration_explain import explain_calibration
+
+    rng = np.random.default_rng(5)
+    scenarios = ("ceiling", "stack", "dominoes")
+    stack_ids = scenario_index_set("stack", class_split=True).object_ids
+    for i in range(90):
+        scenario = scenarios[i % 3]
+        shape = scenario_index_set(scenario).shape
+        errors = rng.uniform(0.1, 0.3, size=shape)
+        classes = np.zeros(shape[:2], dtype=np.int8)  # every answer still
+        if i == 7:  # a training stack trajectory: the target rolled off its standing stack
+            errors[stack_ids.index("target@still") // len(EVENT_CLASSES), 2, 1] = 1.9
+        if i == 58:  # a calibration stack trajectory erring where training did not
+            errors[0, 3, 0] = 2.4  # block0, t_k 4 s, first future time
+        meta = {
+            "index": i,
+            "scenario": scenario,
+            "case_id": f"{scenario}_{i:02d}",
+            "hazardous": i != 7,
+            "pose_index": i % 5,
+            "latencies": [0.01],
+            "invalid": 0,
+        }
+        save_trajectory(tmp_path, errors, meta, classes)
+    cal = calibration_from_runs(tmp_path, n_train=30, n_cal=60)
+    report = explain_calibration(tmp_path, cal, top=2)
+    row = next(r for r in report.rows if r.row == "target@still")
+    assert row.origin.trajectory == 7 and row.origin.case_id == "stack_07"
+    assert not row.origin.hazardous and row.origin.error == pytest.approx(1.9)
+    ix = cal.part("stack").index_set
+    assert (row.origin.t_k, row.origin.s) == (ix.observation_times[2], ix.future_times[1])
+    assert row.rho == pytest.approx(cal.q_hat * 1.9)
+    # Rows no training answer fell in (every answer was still) take a stand-in.
+    moving = next(r for r in report.rows if r.row == "target@moving")
+    assert moving.origin is None
+    # The stack's largest score is trajectory 58's block0 error over its row's sigma.
+    stack_scores = [s for s in report.scores if s.scenario == "stack"]
+    assert len(stack_scores) == 2 and stack_scores[0].trajectory == 58
+    top = stack_scores[0].origin
+    assert top.row == "block0@still" and top.error == pytest.approx(2.4)
+    assert stack_scores[0].score == pytest.approx(2.4 / top.sigma)
+    assert stack_scores[0].score >= stack_scores[1].score
+    assert (top.t_k, top.s) == (ix.observation_times[3], ix.future_times[0])
+    # The command prints it, and refuses trajectories that did not make the calibration.
+    parser = argparse.ArgumentParser()
+    calibrate_cli.add_arguments(parser)
+    argv = ["--dir", str(tmp_path), "--n-train", "30", "--n-cal", "60", "--explain", "3"]
+    assert calibrate_cli.main(parser.parse_args(argv)) == 0
+    text = capsys.readouterr().out
+    assert "target@still" in text and "trajectory 7 (stack_07 pose 2, benign)" in text
+    assert "trajectory 58" in text
+    other = tmp_path / "other"
+    for i in range(90):
+        scenario = scenarios[i % 3]
+        shape = scenario_index_set(scenario).shape
+        meta = {"index": i, "scenario": scenario, "latencies": [0.01], "invalid": 0}
+        errors = rng.uniform(0.1, 0.3, size=shape)
+        save_trajectory(other, errors, meta, np.zeros(shape[:2], dtype=np.int8))
+    from pss_drake.conformal import CalibrationError
+
+    with pytest.raises(CalibrationError, match="do not give"):
+        explain_calibration(other, cal)
+    calibration_file = tmp_path / "calibration.json"
+    missing = ["--dir", str(tmp_path / "none"), "--calibration", str(calibration_file)]
+    with pytest.raises(SystemExit, match="missing"):
+        calibrate_cli.main(parser.parse_args([*missing, "--explain", "2"]))
