@@ -46,7 +46,10 @@ with the rows' training set, so more is not better here. Measured again on 2026-
 the joint q_hat: 160 per scenario gave q_hat 1.055 (shipped 1.369) and 287/300 held out, and
 shrank the fallen blocks' and the slabs' radii by a fifth, but the standing target's still
 row took 1.91 m from a benign trajectory whose target rolled off the stack by itself (the
-scene has no rolling resistance), and no benign stack configuration reached the goal."""
+scene has no rolling resistance), and no benign stack configuration reached the goal. With
+the target given rolling resistance (branch ``target-rolling-resistance``) the row took
+2.01 m from a hazardous trajectory instead (a strike the rollouts missed), with the same
+benign result."""
 N_TEST = 300
 """Held-out trajectories for ``--coverage`` by default."""
 
