@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pss_drake.conformal import CalibrationError, CalibrationSet, scores
+from pss_drake.conformal import CalibrationError, CalibrationSet, normalised_errors
 
 from .calibration import _gather
 
@@ -131,7 +131,8 @@ def explain_calibration(
         part = calibration.part(scenario)
         ix, sigma = part.index_set, part.sigma
         inside = np.broadcast_to(ix.mask[None], sigma.shape)
-        recomputed = scores(cal[scenario], sigma, ix.mask)
+        ratio = normalised_errors(cal[scenario], sigma, ix.mask)
+        recomputed = ratio.reshape(ratio.shape[0], -1).max(axis=1, initial=0.0)
         stored = np.asarray(calibration.scores[scenario], dtype=float)
         if recomputed.shape != stored.shape or not np.allclose(
             np.sort(recomputed), np.sort(stored), rtol=1e-9, atol=0.0
@@ -155,12 +156,6 @@ def explain_calibration(
                 if abs(largest - own) <= _SAME * own:
                     origin = _origin(train_meta[scenario][n], ix, j, kk, mm, largest, own)
             rows.append(RowReport(scenario, key, rho, origin))
-        ratio = np.where(
-            np.isnan(cal[scenario]),
-            0.0,
-            np.where(np.isinf(cal[scenario]), np.inf, cal[scenario] / sigma[None]),
-        )
-        ratio = np.where(inside[None], ratio, 0.0)
         for n in np.argsort(-recomputed, kind="stable")[:top]:
             meta = cal_meta[scenario][n]
             origin = None

@@ -723,6 +723,19 @@ def sigma_table(
     return _widen_rows(sigma, empty | sparse, stand_in)
 
 
+def normalised_errors(
+    cal_errors: np.ndarray, sigma: np.ndarray, mask: np.ndarray | None = None
+) -> np.ndarray:
+    """``error / sigma`` at every entry (N, *sigma.shape): 0 for no entry (NaN) and outside
+    ``mask`` (:attr:`IndexSet.mask`), +∞ for a missing prediction (+inf). :func:`scores` is
+    its largest per trajectory."""
+    sigma = np.asarray(sigma, dtype=float)
+    inside = _in_set(mask, sigma.shape)
+    errors = _as_index_array(cal_errors, sigma.shape, "cal_errors")
+    ratio = np.where(np.isnan(errors), 0.0, np.where(np.isinf(errors), np.inf, errors / sigma))
+    return np.where(inside[None], ratio, 0.0)
+
+
 def scores(cal_errors: np.ndarray, sigma: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
     """``R_c = max over the index set of error / sigma`` (N,); +∞ where any entry is missing.
 
@@ -730,12 +743,8 @@ def scores(cal_errors: np.ndarray, sigma: np.ndarray, mask: np.ndarray | None = 
     ``sigma`` (*index_shape) [m]; ``mask`` (:attr:`IndexSet.mask`): entries outside the set
     are ignored.
     """
-    sigma = np.asarray(sigma, dtype=float)
-    inside = _in_set(mask, sigma.shape)
-    errors = _as_index_array(cal_errors, sigma.shape, "cal_errors")
-    ratio = np.where(np.isnan(errors), 0.0, np.where(np.isinf(errors), np.inf, errors / sigma))
-    ratio = np.where(inside[None], ratio, 0.0)
-    return ratio.reshape(errors.shape[0], -1).max(axis=1, initial=0.0)
+    ratio = normalised_errors(cal_errors, sigma, mask)
+    return ratio.reshape(ratio.shape[0], -1).max(axis=1, initial=0.0)
 
 
 def _rank(n: int, delta: float) -> int:
