@@ -1,8 +1,11 @@
 """The PSS perception chain, added to an episode by :func:`build_episode`'s ``perception``::
 
-    plant ─state─► RgbdCamera ─rgbd─► ObjectTracker ─tracks─► EventPredictor ─prediction─►
-                                   └───────────────rgbd───────────┘          │
+    plant ─state─► RgbdCamera ─rgbd─► ObjectTracker ─tracks─► EventPredictor ─prediction,─►
+                                   └───────────────rgbd───────────┘          │ tracks
                                                           ConformalOccupancy ◄┘ ─► occupancy
+
+(the occupancy reads the tracks the prediction in force was made from, as the calibration
+scored it, not the tracker's latest).
 
 Which backend answers is the caller's choice (``predictor``); ``calibration`` None means no
 conformal margin.
@@ -97,7 +100,9 @@ def pss_perception(
         builder.Connect(tracker.GetOutputPort("tracks"), predictor.GetInputPort("tracks"))
         builder.Connect(ctx.planar_state, predictor.GetInputPort("planar_state"))
         builder.Connect(predictor.GetOutputPort("prediction"), occupancy.GetInputPort("prediction"))
-        builder.Connect(tracker.GetOutputPort("tracks"), occupancy.GetInputPort("tracks"))
+        # The occupancy reads the tracks the prediction in force was made from, as the
+        # calibration scored it (EventPredictor's "tracks" output), not the tracker's latest.
+        builder.Connect(predictor.GetOutputPort("tracks"), occupancy.GetInputPort("tracks"))
         return occupancy
 
     return add

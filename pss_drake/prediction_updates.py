@@ -28,7 +28,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from pss_drake.events import DISPLACEMENT, DISPLACEMENT_DT, RELEASE_WINDOW, EventPrediction
+from pss_drake.events import DISPLACEMENT, DISPLACEMENT_DT, RELEASE_WINDOW, EventPrediction, Tracks
 
 UNRECOVERABLE = "the current state is not recoverable under this prediction"
 RECOVERABLE_TOLERANCE = 1e-9
@@ -59,14 +59,23 @@ class AcceptanceConfig:
 class PredictorMemory:
     """What the predictor system remembers (its abstract state; immutable, so shared on copy).
 
-    ``active``: the prediction the filter uses; ``pending``: an answer waiting out the
-    latency, active from ``pending_at``; ``frames``: recent ``(time, rgb)`` frames, oldest
-    first; counters of requests, acceptances and rejections; ``last_reason``: why the last
-    answer was rejected (empty if accepted).
+    ``active``: the prediction the filter uses, and ``active_tracks`` the tracks it was made
+    from (the tracker's at its ``t_k``); ``pending``: an answer waiting out the latency,
+    active from ``pending_at``, with its ``pending_tracks``; ``frames``: recent
+    ``(time, rgb)`` frames, oldest first; counters of requests, acceptances and rejections;
+    ``last_reason``: why the last answer was rejected (empty if accepted).
+
+    The occupancy is drawn from ``active`` with ``active_tracks``, as the calibration scores
+    each answer with the tracks it was made from: the tracker's later tracks may have dropped
+    every sample by ``t_k`` (an object seen again after 2 s out of view starts a new history),
+    which left a valid prediction without a measured centre, the whole plane, until the next
+    answer; and their velocities are no longer those the answer was made from.
     """
 
     active: EventPrediction
+    active_tracks: Tracks = Tracks(0.0)
     pending: EventPrediction | None = None
+    pending_tracks: Tracks | None = None
     pending_at: float = float("nan")
     frames: tuple[tuple[float, np.ndarray], ...] = ()
     requests: int = 0
@@ -128,17 +137,29 @@ def apply_answer(
     inventory_ids: Sequence[str],
     recoverable: Callable[[EventPrediction], bool] | None,
     config: AcceptanceConfig,
+    tracks: Tracks | None = None,
 ) -> PredictorMemory:
-    """The memory after reviewing ``candidate`` at ``t`` (accepted, or the old one kept)."""
+    """The memory after reviewing ``candidate`` at ``t`` (accepted, or the old one kept).
+
+    ``tracks``: what ``candidate`` was made from; they become ``active_tracks`` with it
+    (None: an empty ``Tracks``, for answers that need none)."""
     reason = review(
         candidate, t=t, inventory_ids=inventory_ids, recoverable=recoverable, config=config
     )
+    made_from = tracks if tracks is not None else Tracks(float(candidate.t_k))
     if not reason:
-        return replace(memory, active=candidate, accepted=memory.accepted + 1, last_reason="")
+        return replace(
+            memory,
+            active=candidate,
+            active_tracks=made_from,
+            accepted=memory.accepted + 1,
+            last_reason="",
+        )
     if reason == UNRECOVERABLE and config.unrecoverable == "brake":
         return replace(
             memory,
             active=candidate,
+            active_tracks=made_from,
             accepted=memory.accepted + 1,
             last_reason=f"{reason} (put in force: the filter brakes)",
         )

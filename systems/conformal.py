@@ -31,9 +31,12 @@ class ConformalOccupancy(LeafSystem):
     - ``prediction`` (abstract :class:`~pss_drake.events.EventPrediction`): the latest
       prediction, made at its ``t_k``.
     - ``tracks`` (abstract :class:`~pss_drake.events.Tracks`): measured object motion, the
-      tracks the prediction was made from or live ones: each object's centre is its latest
-      sample at or before ``t_k`` (:func:`~pss_drake.motion.centre_at`), the velocity its
-      latest fit.
+      tracks the prediction was made from (:class:`EventPredictor`'s ``tracks`` output): each
+      object's centre is its latest sample at or before ``t_k``
+      (:func:`~pss_drake.motion.centre_at`), the velocity its fit then. The calibration
+      scores each answer with those; the tracker's live tracks differ from them in the
+      velocity, and lose every sample by ``t_k`` of an object seen again after its history
+      ran out (the whole plane).
     - ``occupancy`` (abstract :class:`~pss_drake.occupancy.Occupancy`): a direct function of
       the inputs (cached on them). The whole plane when an input is unconnected, the
       prediction is invalid, an object is missing or the calibration gives no radius.

@@ -53,12 +53,16 @@ class EventPredictor(LeafSystem):
         - planar_state
         output_ports:
         - prediction
+        - tracks
 
     - ``tracks``: :class:`~pss_drake.events.Tracks` from the tracker.
     - ``rgbd``: :class:`~pss_drake.camera.RgbdFrame` (optional: no frames if unconnected).
     - ``planar_state``: ``[x, y, vx, vy]`` of the filter (optional: without it the
       recoverability check is skipped).
     - ``prediction``: the :class:`~pss_drake.events.EventPrediction` in force.
+    - ``tracks`` (output): the :class:`~pss_drake.events.Tracks` that prediction was made
+      from (the input's at its request time); :class:`ConformalOccupancy` draws the
+      occupancy from the two, as the calibration scored each answer with its own tracks.
 
     ``calibration`` and ``region`` are the occupancy's (:class:`ConformalOccupancy`), with
     which the recoverability check draws a candidate answer.
@@ -106,6 +110,12 @@ class EventPredictor(LeafSystem):
             "prediction",
             lambda: AbstractValue.Make(PredictorMemory.initial().active),
             lambda c, o: o.set_value(c.get_abstract_state(self._memory).get_value().active),
+            prerequisites_of_calc={self.abstract_state_ticket(self._memory)},
+        )
+        self.DeclareAbstractOutputPort(
+            "tracks",
+            lambda: AbstractValue.Make(PredictorMemory.initial().active_tracks),
+            lambda c, o: o.set_value(c.get_abstract_state(self._memory).get_value().active_tracks),
             prerequisites_of_calc={self.abstract_state_ticket(self._memory)},
         )
         self.DeclarePeriodicUnrestrictedUpdateEvent(FRAME_PERIOD, 0.0, self._tick)
@@ -161,7 +171,12 @@ class EventPredictor(LeafSystem):
             config=self._acceptance,
         )
         if memory.pending is not None and t >= memory.pending_at - TIME_TOLERANCE:
-            memory = apply_answer(replace(memory, pending=None), memory.pending, **review)
+            memory = apply_answer(
+                replace(memory, pending=None, pending_tracks=None),
+                memory.pending,
+                tracks=memory.pending_tracks,
+                **review,
+            )
         if self._is_request_time(t):
             request = PredictionRequest(
                 t_k=t,
@@ -173,9 +188,11 @@ class EventPredictor(LeafSystem):
             answer = self._predictor.predict(request)
             memory = replace(memory, requests=memory.requests + 1)
             if self._latency > 0:
-                memory = replace(memory, pending=answer, pending_at=t + self._latency)
+                memory = replace(
+                    memory, pending=answer, pending_tracks=tracks, pending_at=t + self._latency
+                )
             else:
-                memory = apply_answer(memory, answer, **review)
+                memory = apply_answer(memory, answer, tracks=tracks, **review)
         memory = expire(memory, t)
         state.get_mutable_abstract_state(self._memory).set_value(memory)
         return EventStatus.Succeeded()

@@ -7,7 +7,7 @@ import pytest
 import toy_scenario
 from pydrake.systems.analysis import Simulator
 
-from pss_drake.events import EventPrediction, ObjectEvent, Tracks
+from pss_drake.events import EventPrediction, ObjectEvent, ObjectTrack, Tracks
 from pss_drake.prediction_updates import (
     UNRECOVERABLE,
     AcceptanceConfig,
@@ -159,6 +159,49 @@ def test_latency_delays_activation_and_keeps_t_k():
     assert prediction.valid and prediction.t_k == pytest.approx(1.0)
 
 
+def _tracks_at(t):
+    track = ObjectTrack("box", np.array([t]), np.zeros((1, 3)), np.ones(3), np.zeros(3), True, t)
+    return Tracks(t, (track,))
+
+
+def test_the_tracks_output_is_what_the_prediction_in_force_was_made_from():
+    """The occupancy is drawn from the answer and the tracks it was made from (as the
+    calibration scores it), not from tracks the tracker has updated since."""
+    system = _system(Scripted(bad_at={2.0}))
+    context = system.CreateDefaultContext()
+    port = system.GetInputPort("tracks")
+    port.FixValue(context, _tracks_at(0.95))
+    simulator = Simulator(system, context)
+    simulator.AdvanceTo(1.01)
+    assert system.GetOutputPort("prediction").Eval(simulator.get_context()).t_k == 1.0
+    made_from = system.GetOutputPort("tracks").Eval(simulator.get_context())
+    assert made_from.t == pytest.approx(0.95)
+    port.FixValue(simulator.get_context(), _tracks_at(1.5))
+    simulator.AdvanceTo(1.6)
+    assert system.GetOutputPort("tracks").Eval(simulator.get_context()).t == pytest.approx(0.95)
+    simulator.AdvanceTo(2.01)  # the answer at 2.0 is rejected: the one of 1.0 stays, so do its
+    context = simulator.get_context()
+    assert system.GetOutputPort("prediction").Eval(context).t_k == pytest.approx(1.0)
+    assert system.GetOutputPort("tracks").Eval(context).t == pytest.approx(0.95)
+    simulator.AdvanceTo(3.01)
+    assert system.GetOutputPort("prediction").Eval(context).t_k == pytest.approx(3.0)
+    assert system.GetOutputPort("tracks").Eval(context).t == pytest.approx(1.5)
+
+
+def test_a_delayed_answer_comes_into_force_with_the_tracks_it_was_asked_with():
+    system = _system(Scripted(), latency=0.3)
+    context = system.CreateDefaultContext()
+    port = system.GetInputPort("tracks")
+    port.FixValue(context, _tracks_at(0.95))
+    simulator = Simulator(system, context)
+    simulator.AdvanceTo(1.1)
+    port.FixValue(simulator.get_context(), _tracks_at(1.05))
+    simulator.AdvanceTo(1.36)
+    context = simulator.get_context()
+    assert system.GetOutputPort("prediction").Eval(context).t_k == pytest.approx(1.0)
+    assert system.GetOutputPort("tracks").Eval(context).t == pytest.approx(0.95)
+
+
 def test_oracle_reads_the_robot_absent_future_through_the_schema():
     from pss_drake.predictors.base import PredictionRequest
     from pss_drake.predictors.oracle import OraclePredictor
@@ -212,6 +255,18 @@ def test_camera_chain_feeds_frames_and_tracks_to_the_predictor():
     assert memory.requests == 2 and memory.accepted >= 1
     assert len(memory.frames) == 16, "camera frames reach the predictor"
     assert memory.frames[-1][1].shape == (120, 160, 3)
+    # The occupancy reads the tracks the prediction in force was made from, not the
+    # tracker's latest (which move on with every frame after the request at 2.0 s).
+    simulator.AdvanceTo(2.3)
+    memory = predictor.memory(predictor.GetMyContextFromRoot(simulator.get_context()))
+    occupancy = episode.diagram.GetSubsystemByName("conformal_occupancy")
+    root = simulator.get_context()
+    read = occupancy.GetInputPort("tracks").Eval(occupancy.GetMyContextFromRoot(root))
+    tracker = episode.diagram.GetSubsystemByName("object_tracker")
+    live = tracker.GetOutputPort("tracks").Eval(tracker.GetMyContextFromRoot(root))
+    assert memory.active.t_k == pytest.approx(2.0)
+    assert read.t <= memory.active.t_k < live.t
+    assert read.t == memory.active_tracks.t
 
 
 def test_pss_no_conformal_wires_camera_tracker_and_world_model():
