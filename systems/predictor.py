@@ -164,17 +164,14 @@ class EventPredictor(LeafSystem):
                 frames = (*frames, (float(frame.time), frame.rgb))[-self._n_frames :]
         memory = replace(memory, frames=frames)
         tracks: Tracks = self._tracks.Eval(context)
-        review = dict(
-            t=t,
-            inventory_ids=self._ids,
-            recoverable=self._recoverable(context, tracks),
-            config=self._acceptance,
-        )
+        review = dict(t=t, inventory_ids=self._ids, config=self._acceptance)
         if memory.pending is not None and t >= memory.pending_at - TIME_TOLERANCE:
+            made_from = memory.pending_tracks  # a delayed answer is judged with its own tracks
             memory = apply_answer(
                 replace(memory, pending=None, pending_tracks=None),
                 memory.pending,
-                tracks=memory.pending_tracks,
+                tracks=made_from,
+                recoverable=self._recoverable(context, made_from),
                 **review,
             )
         if self._is_request_time(t):
@@ -192,7 +189,13 @@ class EventPredictor(LeafSystem):
                     memory, pending=answer, pending_tracks=tracks, pending_at=t + self._latency
                 )
             else:
-                memory = apply_answer(memory, answer, tracks=tracks, **review)
+                memory = apply_answer(
+                    memory,
+                    answer,
+                    tracks=tracks,
+                    recoverable=self._recoverable(context, tracks),
+                    **review,
+                )
         memory = expire(memory, t)
         state.get_mutable_abstract_state(self._memory).set_value(memory)
         return EventStatus.Succeeded()
