@@ -9,10 +9,16 @@ per sample; columns:
 
 ``t, x, y, vx, vy, speed, u_nom_x, u_nom_y, u_x, u_y, status, h_C_min, h_S_min,
 h_static_min, n_rows, n_active, active_kinds, prediction_t_k, prediction_valid,
-predictions_accepted, predictions_rejected``
+predictions_accepted, predictions_rejected, occupancy_whole, nearest``
 
 (the filter and prediction columns are empty where the episode has no filter or
-predictor).
+predictor), and per object of the occupancy, ``<id>_radius`` (its disk's radius now, m),
+``<id>_clearance`` (the distance from the robot's centre to that disk, m: negative inside
+it; the filter also keeps the robot's radius and margin off it) and, where a calibration
+gave the radii, ``<id>_class`` (the event class its conformal radius was looked up under).
+``nearest`` names the object of least clearance; ``occupancy_whole`` is True while the
+occupancy is the whole plane (no prediction in force: the robot brakes). They answer the
+usual question about a stopped robot: whose disk, of what class, holds it.
 """
 
 from __future__ import annotations
@@ -61,6 +67,7 @@ class TraceRecorder:
         }
         row.update(_filter_columns(self.episode.safety_filter, root, self._context))
         row.update(_predictor_columns(self._predictor, root, self._context))
+        row.update(_occupancy_columns(self.episode.occupancy_source, x[:2], root, self._context))
         self.rows.append(row)
 
     def frame(self):
@@ -126,14 +133,39 @@ def _predictor_columns(predictor, root, context_of) -> dict:
     }
 
 
+def _occupancy_columns(source, position: np.ndarray, root, context_of) -> dict:
+    if source is None:
+        return {"occupancy_whole": False, "nearest": ""}
+    from pss_drake.occupancy import interpolate
+
+    occupancy = source.GetOutputPort("occupancy").Eval(context_of(source, root))
+    if occupancy.is_whole_plane:
+        return {"occupancy_whole": True, "nearest": ""}
+    row: dict = {"occupancy_whole": False, "nearest": ""}
+    if occupancy.n_objects == 0:
+        return row
+    centres, radii = interpolate(occupancy, np.array([root.get_time()]))
+    clearance = np.linalg.norm(centres[:, 0] - position, axis=1) - radii[:, 0]
+    for j, object_id in enumerate(occupancy.object_ids):
+        row[f"{object_id}_radius"] = float(radii[j, 0])
+        row[f"{object_id}_clearance"] = float(clearance[j])
+        if occupancy.classes:
+            row[f"{object_id}_class"] = occupancy.classes[j]
+    row["nearest"] = occupancy.object_ids[int(np.argmin(clearance))]
+    return row
+
+
 def plot_trace(trace, path: str | Path, title: str = "") -> Path:
-    """Speed, accelerations, margins and prediction updates of a trace (a DataFrame)."""
+    """Speed, accelerations, margins, prediction updates and (where the trace has them) each
+    disk's clearance of a trace (a DataFrame)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(4, 1, figsize=(8.0, 8.0), sharex=True)
+    clearances = [c for c in trace.columns if c.endswith("_clearance")]
+    rows = 5 if clearances else 4
+    fig, axes = plt.subplots(rows, 1, figsize=(8.0, 2.0 * rows), sharex=True)
     t = trace["t"]
     axes[0].plot(t, trace["speed"], label="planar speed")
     axes[0].set_ylabel("m/s")
@@ -151,7 +183,13 @@ def plot_trace(trace, path: str | Path, title: str = "") -> Path:
     if np.any(trace["predictions_accepted"] >= 0):
         axes[3].plot(t, trace["predictions_accepted"], label="predictions accepted")
         axes[3].plot(t, trace["predictions_rejected"], label="predictions rejected")
-    axes[3].set_xlabel("time [s]")
+    for column in clearances:
+        axes[4].plot(t, trace[column], label=column.removesuffix("_clearance"))
+    if clearances:
+        axes[4].axhline(0.0, color="0.4", linewidth=0.8)
+        axes[4].set_ylabel("clearance [m]")
+        axes[4].set_ylim(-2.0, 5.0)
+    axes[-1].set_xlabel("time [s]")
     for ax in axes:
         ax.legend(loc="upper right", fontsize=8)
         ax.grid(alpha=0.3)

@@ -1318,8 +1318,9 @@ def predicted_occupancy(
     try:
         forecasts = forecast(prediction, tracks, inventory, config, future_times=s)
         rho = np.zeros((len(ids), s.size))
+        classes = ()
         if calibration is not None:
-            classes = answer_classes(prediction, tracks, inventory, forecasts, region)
+            classes = tuple(answer_classes(prediction, tracks, inventory, forecasts, region))
             rho = np.stack(
                 [calibration.rho(j, t_k, s, c) for j, c in zip(ids, classes, strict=True)]
             )
@@ -1331,4 +1332,4 @@ def predicted_occupancy(
     disk = disk_nodes(np.stack([f.low for f in forecasts]))
     centers = np.where(disk[..., None], mean, np.asarray(PARKED_CENTER))
     radii = np.where(disk, r_j[:, None] + spread + rho, 0.0)
-    return Occupancy(centers, radii, t_k + s, t_k, object_ids=ids)
+    return Occupancy(centers, radii, t_k + s, t_k, object_ids=ids, classes=classes)

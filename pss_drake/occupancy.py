@@ -27,6 +27,9 @@ class Occupancy:
     - ``t_k``: observation time the prediction was made from [s].
     - ``valid``: ``False`` means the whole plane is occupied (invalid or missing prediction).
     - ``object_ids``: n_obj names, for diagnostics.
+    - ``classes``: per object, the event class its conformal radius was looked up under
+      (:func:`~pss_drake.conformal.answer_class`: ``"still"``, ``"lost"``, ...), for
+      diagnostics; empty when no calibration gave the radii.
 
     Construction validates shapes and values and raises ``ValueError`` saying what to fix.
     """
@@ -37,6 +40,7 @@ class Occupancy:
     t_k: float
     valid: bool = True
     object_ids: tuple[str, ...] = field(default=())
+    classes: tuple[str, ...] = field(default=())
 
     def __post_init__(self) -> None:
         centers = np.asarray(self.centers, dtype=float)
@@ -61,6 +65,9 @@ class Occupancy:
             raise ValueError(f"Occupancy.object_ids has {len(ids)} names for {n_obj} objects")
         if not ids:
             ids = tuple(f"object_{j}" for j in range(n_obj))
+        classes = tuple(str(c) for c in self.classes)
+        if classes and len(classes) != n_obj:
+            raise ValueError(f"Occupancy.classes has {len(classes)} entries for {n_obj} objects")
         if bool(self.valid):
             if n_obj > 0 and n_t == 0:
                 raise ValueError(
@@ -82,6 +89,7 @@ class Occupancy:
         object.__setattr__(self, "t_k", float(self.t_k))
         object.__setattr__(self, "valid", bool(self.valid))
         object.__setattr__(self, "object_ids", ids)
+        object.__setattr__(self, "classes", classes)
 
     @property
     def n_objects(self) -> int:

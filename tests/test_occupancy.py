@@ -36,6 +36,7 @@ def test_valid_occupancy_holds_read_only_arrays():
         (dict(times=np.array([0.1, 0.1, 0.2])), "strictly increasing"),
         (dict(radii=-np.ones((2, 3))), "≥ 0"),
         (dict(object_ids=("a",)), "1 names for 2 objects"),
+        (dict(classes=("still",)), "classes has 1 entries for 2 objects"),
         (dict(t_k=np.nan), "t_k must be finite"),
     ],
 )

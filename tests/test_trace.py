@@ -22,3 +22,39 @@ def test_episode_trace_and_plot(tmp_path, capsys):
     assert main(["plot", str(trace)]) == 0
     assert trace.with_suffix(".png").stat().st_size > 10_000
     assert "wrote" in capsys.readouterr().out
+
+
+def test_a_pss_trace_names_each_disk_its_class_and_the_nearest(tmp_path):
+    """Which object's disk, looked up under which event class, is nearest the robot."""
+    trace = tmp_path / "pss.parquet"
+    code = main(
+        ["episode", "stack_00", "--method", "pss", "--horizon", "3.1", "--trace", str(trace)]
+    )
+    assert code == 0
+    frame = pd.read_parquet(trace)
+    assert frame.loc[frame["t"] < 0.9, "occupancy_whole"].all(), "no prediction before 1 s"
+    later = frame[frame["t"] > 2.5]
+    assert not later["occupancy_whole"].any()
+    ids = ("block0", "block1", "block2", "block3", "target", "ball")
+    for object_id in ids:
+        assert later[f"{object_id}_radius"].gt(0.0).all()
+        assert (
+            later[f"{object_id}_class"]
+            .isin(["still", "moving", "unseen", "doubtful", "grounded", "lost", "away"])
+            .all()
+        )
+    clearance = later[[f"{i}_clearance" for i in ids]].to_numpy()
+    nearest = [ids[k] for k in clearance.argmin(axis=1)]
+    assert later["nearest"].tolist() == nearest
+    assert main(["plot", str(trace)]) == 0
+    assert trace.with_suffix(".png").stat().st_size > 10_000
+
+
+def test_a_baseline_trace_has_clearances_but_no_classes(tmp_path):
+    trace = tmp_path / "backup.parquet"
+    args = ["episode", "stack_00", "--method", "backup_cbf", "--horizon", "0.5"]
+    assert main([*args, "--trace", str(trace)]) == 0
+    frame = pd.read_parquet(trace)
+    assert not frame["occupancy_whole"].any()
+    assert any(c.endswith("_clearance") for c in frame.columns)
+    assert not any(c.endswith("_class") for c in frame.columns)
