@@ -101,6 +101,10 @@ class PerceptionContext:
     model: mujoco.MjModel
     """The stepped model (the plant's)."""
     filter_config: FilterConfig
+    heading_reference: object = None
+    """The locomotion command's ``heading_reference`` input: a perception may drive it (the
+    PSS chain's :class:`~pss_drake.systems.heading.LookAtLost`); left unconnected, the robot
+    faces along the route (+x)."""
 
 
 @dataclass
@@ -174,6 +178,7 @@ def build_episode(
                 scene=scene,
                 model=plant.world.model,
                 filter_config=config,
+                heading_reference=go1.command.GetInputPort("heading_reference"),
             )
         )
     elif occupancy_source is not None:
@@ -216,8 +221,9 @@ def build_episode(
     builder.Connect(
         integrator.GetOutputPort("velocity_command"), go1.command.GetInputPort("velocity_command")
     )
-    heading = builder.AddNamedSystem("heading_reference", ConstantVectorSource(np.zeros(1)))
-    builder.Connect(heading.get_output_port(), go1.command.GetInputPort("heading_reference"))
+    if not builder.IsConnectedOrExported(go1.command.GetInputPort("heading_reference")):
+        heading = builder.AddNamedSystem("heading_reference", ConstantVectorSource(np.zeros(1)))
+        builder.Connect(heading.get_output_port(), go1.command.GetInputPort("heading_reference"))
 
     monitor = add_monitor(builder, case, scene, go1_scene, plant, objects, measured)
     builder.Connect(safety_filter.GetOutputPort("diagnostics"), monitor.GetInputPort("diagnostics"))

@@ -24,6 +24,7 @@ from pss_drake.predictors.oracle import OraclePredictor
 from pss_drake.predictors.world_model import WorldModelPredictor
 from pss_drake.scenarios.base import CaseSpec, placed_inventory
 from pss_drake.systems.conformal import ConformalOccupancy
+from pss_drake.systems.heading import LookAtLost
 from pss_drake.systems.perception import ObjectTracker, PrivilegedTracks, RgbdCamera
 from pss_drake.systems.predictor import EventPredictor
 
@@ -50,11 +51,14 @@ def pss_perception(
     calibration: Calibration | None = None,
     latency: float = 0.0,
     privileged_tracks: bool = False,
+    look_at_lost: bool = True,
 ) -> Callable[[PerceptionContext], ConformalOccupancy]:
     """A ``perception`` function for :func:`build_episode` with the given backend.
 
     ``privileged_tracks`` replaces the camera and tracker by exact simulator tracks (for
-    the oracle upper bound only)."""
+    the oracle upper bound only). ``look_at_lost`` lets :class:`LookAtLost` steer the heading
+    (a robot standing inside the disk of an object lost from view turns to look for it);
+    False keeps it facing along the route."""
 
     def add(ctx: PerceptionContext) -> ConformalOccupancy:
         builder, objects = ctx.builder, ctx.scene.objects
@@ -103,6 +107,12 @@ def pss_perception(
         # The occupancy reads the tracks the prediction in force was made from, as the
         # calibration scored it (EventPredictor's "tracks" output), not the tracker's latest.
         builder.Connect(predictor.GetOutputPort("tracks"), occupancy.GetInputPort("tracks"))
+        if look_at_lost and ctx.heading_reference is not None:
+            look = builder.AddNamedSystem("look_at_lost", LookAtLost())
+            builder.Connect(ctx.planar_state, look.GetInputPort("planar_state"))
+            builder.Connect(tracker.GetOutputPort("tracks"), look.GetInputPort("tracks"))
+            builder.Connect(occupancy.GetOutputPort("occupancy"), look.GetInputPort("occupancy"))
+            builder.Connect(look.GetOutputPort("heading_reference"), ctx.heading_reference)
         return occupancy
 
     return add

@@ -1,0 +1,118 @@
+"""Looking for an object lost from view: the heading rule of :class:`~pss_drake.systems.
+heading.LookAtLost`.
+
+An object the tracker has not seen for a while is answered *lost*
+(:func:`~pss_drake.conformal.answer_class`): where it went since is only assumed, so its disk
+is wide (the stack's target knocked off and rolled out of view: 5.5 m) and it moves on with
+the assumed roll, so a robot inside it brakes and, facing along the route, never sees the
+object again. In the 40 hazardous stack configurations the robot stood 116 s inside such
+disks of the target (and 123 s inside its moving disk), most of it from 5-8 s to the horizon.
+
+The rule: while the robot stands still (planar speed below :attr:`LookConfig.still_speed`)
+inside the disk of an object that is not in view and was last seen more than
+:attr:`LookConfig.stale_age` ago, turn toward the centre of its disk now (where the prediction
+in force takes it to be: a lost ball rolled on at its last measured velocity), and hold that
+heading for
+:attr:`LookConfig.dwell` (more than the predictor's 1 s period, so an answer is made from what
+the turn shows); otherwise face along the route. Of several such objects it looks for the one
+whose disk reaches deepest into the robot.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from pss_drake.events import Tracks
+from pss_drake.occupancy import Occupancy, interpolate
+
+
+@dataclass(frozen=True)
+class LookConfig:
+    """Settings of the heading rule (this implementation's choices)."""
+
+    period: float = 0.05
+    """How often the rule is applied, s (the camera's 20 Hz)."""
+    still_speed: float = 0.1
+    """The robot stands still below this planar speed, m/s."""
+    inside: float = 0.4
+    """The robot is in an object's disk when its centre is less than this outside it, m (the
+    robot's radius, 0.3 m in the filter, plus a margin)."""
+    stale_age: float = 0.5
+    """An object not in view, last seen more than this ago, is looked for, s (the lost class's
+    age, :data:`~pss_drake.conformal.LOST_AGE`)."""
+    dwell: float = 1.5
+    """A chosen heading is held this long, s."""
+
+    def __post_init__(self) -> None:
+        for name in ("period", "still_speed", "stale_age", "dwell"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"LookConfig.{name} must be positive and finite, got {value}")
+        if not math.isfinite(self.inside):
+            raise ValueError(f"LookConfig.inside must be finite, got {self.inside}")
+
+
+@dataclass(frozen=True)
+class LookState:
+    """The heading in force, rad, until ``until`` s, and the object looked for ("" along the
+    route)."""
+
+    heading: float
+    until: float = -math.inf
+    looking_for: str = ""
+
+
+def lost_objects_holding(
+    t: float, position: np.ndarray, tracks: Tracks, occupancy: Occupancy, config: LookConfig
+) -> list[tuple[float, str, np.ndarray]]:
+    """``(clearance, object id, disk centre (2,))`` of every object whose disk holds the
+    robot at ``position`` at time ``t`` and that is not in view and stale, least clearance
+    first."""
+    if occupancy.is_whole_plane or occupancy.n_objects == 0:
+        return []
+    centres, radii = interpolate(occupancy, np.array([t]))
+    clearance = np.linalg.norm(centres[:, 0] - position, axis=1) - radii[:, 0]
+    found = []
+    for j, object_id in enumerate(occupancy.object_ids):
+        if clearance[j] >= config.inside:
+            continue
+        try:
+            track = tracks.get(object_id)
+        except KeyError:
+            continue
+        if track.seen or track.times.size == 0:
+            continue
+        if not t - float(track.last_seen) > config.stale_age:
+            continue
+        found.append((float(clearance[j]), object_id, np.asarray(centres[j, 0], dtype=float)))
+    return sorted(found, key=lambda item: item[0])
+
+
+def next_look(
+    look: LookState,
+    *,
+    t: float,
+    planar_state: np.ndarray,
+    tracks: Tracks,
+    occupancy: Occupancy,
+    route_heading: float,
+    config: LookConfig,
+) -> LookState:
+    """The heading choice at ``t`` (see the module docstring)."""
+    if t < look.until:
+        return look
+    x = np.asarray(planar_state, dtype=float)
+    if float(np.hypot(x[2], x[3])) >= config.still_speed:
+        return LookState(route_heading)
+    holding = lost_objects_holding(t, x[:2], tracks, occupancy, config)
+    if not holding:
+        return LookState(route_heading)
+    _, object_id, centre = holding[0]
+    offset = centre - x[:2]
+    if not np.all(np.isfinite(offset)) or float(np.hypot(*offset)) < 1e-6:
+        return LookState(route_heading)
+    heading = float(np.arctan2(offset[1], offset[0]))
+    return LookState(heading, until=t + config.dwell, looking_for=object_id)

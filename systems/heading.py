@@ -1,0 +1,89 @@
+"""Where the robot faces: along the route, or, stopped inside the disk of an object it has lost
+from view, toward where the prediction takes that object to be."""
+
+from __future__ import annotations
+
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import BasicVector, Context, EventStatus, LeafSystem, State
+
+from pss_drake.events import Tracks
+from pss_drake.looking import LookConfig, LookState, next_look
+from pss_drake.occupancy import Occupancy, whole_plane
+
+
+class LookAtLost(LeafSystem):
+    """The heading reference of the PSS methods (:func:`pss_drake.looking.next_look`).
+
+    The robot walks facing along the route (its camera looks ahead). Once it has stood still
+    inside the disk of an object the tracker has not seen for a while (an object lost from view
+    keeps the disk of everything it might have done since, and the robot waits it out to the
+    horizon), it turns on the spot toward where the prediction takes that object to be, and
+    holds that heading long enough for the next prediction to be made from the new view; then
+    it faces along the route again. The filter acts on planar motion only, so turning changes
+    none of its constraints, only what the camera sees.
+
+    .. pydrake_system::
+
+        name: LookAtLost
+        input_ports:
+        - planar_state
+        - tracks
+        - occupancy
+        output_ports:
+        - heading_reference
+
+    - ``planar_state``: ``[x, y, vx, vy]`` (the filter's).
+    - ``tracks``: the tracker's :class:`~pss_drake.events.Tracks` (live: whether an object
+      has been seen again).
+    - ``occupancy``: the :class:`~pss_drake.occupancy.Occupancy` the filter acts on.
+    - ``heading_reference``: desired yaw, rad (the locomotion command's input).
+
+    The choice is abstract state (:class:`~pss_drake.looking.LookState`), updated at
+    ``config.period``.
+    """
+
+    def __init__(self, *, route_heading: float = 0.0, config: LookConfig | None = None) -> None:
+        super().__init__()
+        self._config = config or LookConfig()
+        self._route_heading = float(route_heading)
+        self._planar = self.DeclareVectorInputPort("planar_state", 4)
+        self._tracks = self.DeclareAbstractInputPort("tracks", AbstractValue.Make(Tracks(0.0)))
+        self._occupancy = self.DeclareAbstractInputPort(
+            "occupancy", AbstractValue.Make(whole_plane(0.0))
+        )
+        self._state = self.DeclareAbstractState(
+            AbstractValue.Make(LookState(heading=self._route_heading))
+        )
+        self.DeclareVectorOutputPort(
+            "heading_reference",
+            1,
+            self._calc_heading,
+            prerequisites_of_calc={self.abstract_state_ticket(self._state)},
+        )
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self._config.period, 0.0, self._update)
+
+    @property
+    def config(self) -> LookConfig:
+        return self._config
+
+    def look(self, context: Context) -> LookState:
+        """The current choice in ``context`` (this system's context)."""
+        return context.get_abstract_state(self._state).get_value()
+
+    def _calc_heading(self, context: Context, output: BasicVector) -> None:
+        output.SetAtIndex(0, self.look(context).heading)
+
+    def _update(self, context: Context, state: State) -> EventStatus:
+        occupancy: Occupancy = self._occupancy.Eval(context)
+        tracks: Tracks = self._tracks.Eval(context)
+        look = next_look(
+            self.look(context),
+            t=context.get_time(),
+            planar_state=self._planar.Eval(context),
+            tracks=tracks,
+            occupancy=occupancy,
+            route_heading=self._route_heading,
+            config=self._config,
+        )
+        state.get_mutable_abstract_state(self._state).set_value(look)
+        return EventStatus.Succeeded()
