@@ -12,10 +12,10 @@ The rule: while the robot stands still (planar speed below :attr:`LookConfig.sti
 inside the disk of an object that is not in view and was last seen more than
 :attr:`LookConfig.stale_age` ago, turn toward the centre of its disk now (where the prediction
 in force takes it to be: a lost ball rolled on at its last measured velocity), and hold that
-heading for
-:attr:`LookConfig.dwell` (more than the predictor's 1 s period, so an answer is made from what
-the turn shows); otherwise face along the route. Of several such objects it looks for the one
-whose disk reaches deepest into the robot.
+heading for :attr:`LookConfig.dwell` (more than the predictor's 1 s period, so an answer is
+made from what the turn shows); otherwise face along the route. Of several such objects it
+looks for the one whose disk reaches deepest into the robot. The planar state's velocity is
+the commanded one (the filter's state), zero once the filter has braked the robot.
 """
 
 from __future__ import annotations
