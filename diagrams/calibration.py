@@ -63,17 +63,24 @@ from .pss import pss_perception
 
 BLOCK = 30
 """Trajectories per seed: ten cases of each of the three scenarios."""
-TRAJECTORY_FORMAT = 10
+TRAJECTORY_FORMAT = 9
 """Layout of a saved trajectory: 2 adds the event class of every answer, 3 the class
 ``unseen`` (an answer for an object not measured yet), 5 the class ``doubtful``, 6 the class
 ``grounded``, 7 the class ``lost``, 8 the class ``away``
 (:func:`~pss_drake.conformal.answer_class`); 9 the world model's landing rule
 (:attr:`~pss_drake.predictors.world_model.RolloutConfig.landing`: the same layout, other
-answers); 10 the closed loop they are run in: the occupancy drawn from the tracks its
-prediction was made from, and the robot turning to look for an object lost from view
-(:class:`~pss_drake.systems.heading.LookAtLost`), so other views and answers in every
-scenario. Only this format is read: an earlier file of any scenario was made by another
-closed loop."""
+answers). Format 4 also had a class ``stale`` (a still answer of an object last measured
+more than 0.5 s before), a part of ``still``: such a file is read as format 5, its stale
+answers as still (:data:`STALE_IN_FORMAT_4`). A ceiling trajectory of format 4 to 8 is read
+as format 9: only displacement forecasts (stack and dominoes) can be grounded, lost or away,
+or land, so its classes and answers are the same (:data:`CEILING_FORMATS`); a route-scene
+one is refused."""
+CEILING_FORMATS = (4, 5, 6, 7, 8)
+"""Earlier layouts still read for ceiling trajectories."""
+FORMAT_WITH_STALE = 4
+"""The earlier layout still read: its class ``stale`` is read as still."""
+STALE_IN_FORMAT_4 = 4
+"""The class index of ``stale`` in a format-4 trajectory."""
 CASES_PER_SCENARIO = 10
 MIN_SUPPORT = 0
 """By default only a sigma row without any training entry takes its event class's sigma: the
@@ -206,12 +213,16 @@ def save_trajectory(
 
 
 def load_trajectory(path: Path) -> tuple[np.ndarray | None, np.ndarray | None, dict]:
-    """``(errors, classes, meta)`` of a saved trajectory (arrays None for a failed one). Raises
-    ``ValueError`` for a file of another format (:data:`TRAJECTORY_FORMAT`: older ones lack
-    event classes, or were run in another closed loop)."""
+    """``(errors, classes, meta)`` of a saved trajectory (arrays None for a failed one); a
+    format-4 file's stale answers are still (:data:`TRAJECTORY_FORMAT`). Raises
+    ``ValueError`` for a file of another format (older ones lack event classes, or some of
+    them), or a stack or dominoes file older than format 9."""
     with np.load(path) as f:
         meta = json.loads(str(f["meta"]))
-        if meta.get("format") != TRAJECTORY_FORMAT:
+        readable = meta.get("format") == TRAJECTORY_FORMAT or (
+            meta.get("scenario") == "ceiling" and meta.get("format") in CEILING_FORMATS
+        )
+        if not readable:
             raise ValueError(
                 f"{path} is a calibration trajectory of format {meta.get('format', 1)}, this "
                 f"code reads format {TRAJECTORY_FORMAT} (with its event classes); delete the "
@@ -219,7 +230,10 @@ def load_trajectory(path: Path) -> tuple[np.ndarray | None, np.ndarray | None, d
             )
         if meta.get("error"):
             return None, None, meta
-        return np.asarray(f["errors"], dtype=float), np.asarray(f["classes"]), meta
+        classes = np.asarray(f["classes"])
+        if meta["format"] == FORMAT_WITH_STALE:
+            classes = np.where(classes == STALE_IN_FORMAT_4, 0, classes)
+        return np.asarray(f["errors"], dtype=float), classes, meta
 
 
 def _run_and_save(directory: str, indices: list[int], seed0: int) -> list[dict]:

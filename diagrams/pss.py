@@ -51,14 +51,16 @@ def pss_perception(
     calibration: Calibration | None = None,
     latency: float = 0.0,
     privileged_tracks: bool = False,
-    look_at_lost: bool = True,
+    look_at_lost: bool = False,
 ) -> Callable[[PerceptionContext], ConformalOccupancy]:
     """A ``perception`` function for :func:`build_episode` with the given backend.
 
     ``privileged_tracks`` replaces the camera and tracker by exact simulator tracks (for
     the oracle upper bound only). ``look_at_lost`` lets :class:`LookAtLost` steer the heading
-    (a robot standing inside the disk of an object lost from view turns to look for it);
-    False keeps it facing along the route."""
+    (a robot standing inside the disk of an object lost from view turns to look for it).
+    Off by default, the robot facing along the route: the shipped calibration was made so, and
+    under the rule it covers 226 / 300 held-out trajectories (the views it adds change the
+    tracking errors; a calibration made with it has ``q_hat`` 1.544, README "Results")."""
 
     def add(ctx: PerceptionContext) -> ConformalOccupancy:
         builder, objects = ctx.builder, ctx.scene.objects

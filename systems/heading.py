@@ -12,7 +12,9 @@ from pss_drake.occupancy import Occupancy, whole_plane
 
 
 class LookAtLost(LeafSystem):
-    """The heading reference of the PSS methods (:func:`pss_drake.looking.next_look`).
+    """A heading reference for the PSS chain (:func:`pss_drake.looking.next_look`), opt-in:
+    ``pss_perception(..., look_at_lost=True)``; the methods face along the route, as the
+    shipped calibration was made.
 
     The robot walks facing along the route (its camera looks ahead). Once it has stood still
     inside the disk of an object the tracker has not seen for a while (an object lost from view

@@ -120,22 +120,21 @@ def test_the_system_outputs_the_heading_of_its_rule():
     assert heading == pytest.approx(math.pi)
 
 
-def test_the_pss_chain_steers_the_heading_and_a_baseline_faces_the_route():
+def test_the_rule_is_opt_in_and_the_methods_face_the_route():
     from pss_drake.diagrams.episode import build_episode
     from pss_drake.diagrams.methods import build_method_episode
     from pss_drake.diagrams.pss import oracle_predictor, pss_perception
     from pss_drake.scenarios.registry import case_by_id
 
     case = case_by_id("stack_00")
-    pss = build_method_episode(case, "pss")
-    assert isinstance(pss.diagram.GetSubsystemByName("look_at_lost"), LookAtLost)
-    baseline = build_method_episode(case, "backup_cbf")
-    assert baseline.diagram.GetSubsystemByName("heading_reference") is not None  # constant
-    with pytest.raises(RuntimeError):
-        baseline.diagram.GetSubsystemByName("look_at_lost")
-    fixed = build_episode(
-        case, "pss_fixed_heading", perception=pss_perception(oracle_predictor, look_at_lost=False)
+    for method in ("pss", "backup_cbf"):
+        episode = build_method_episode(case, method)
+        assert episode.diagram.GetSubsystemByName("heading_reference") is not None  # constant
+        with pytest.raises(RuntimeError):
+            episode.diagram.GetSubsystemByName("look_at_lost")
+    looking = build_episode(
+        case, "pss_looking", perception=pss_perception(oracle_predictor, look_at_lost=True)
     )
-    assert fixed.diagram.GetSubsystemByName("heading_reference") is not None
+    assert isinstance(looking.diagram.GetSubsystemByName("look_at_lost"), LookAtLost)
     with pytest.raises(RuntimeError):
-        fixed.diagram.GetSubsystemByName("look_at_lost")
+        looking.diagram.GetSubsystemByName("heading_reference")
