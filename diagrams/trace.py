@@ -136,7 +136,7 @@ def _predictor_columns(predictor, root, context_of) -> dict:
 def _occupancy_columns(source, position: np.ndarray, root, context_of) -> dict:
     if source is None:
         return {"occupancy_whole": False, "nearest": ""}
-    from pss_drake.occupancy import interpolate
+    from pss_drake.occupancy import disks_now
 
     occupancy = source.GetOutputPort("occupancy").Eval(context_of(source, root))
     if occupancy.is_whole_plane:
@@ -144,10 +144,9 @@ def _occupancy_columns(source, position: np.ndarray, root, context_of) -> dict:
     row: dict = {"occupancy_whole": False, "nearest": ""}
     if occupancy.n_objects == 0:
         return row
-    centres, radii = interpolate(occupancy, np.array([root.get_time()]))
-    clearance = np.linalg.norm(centres[:, 0] - position, axis=1) - radii[:, 0]
+    _, radii, clearance = disks_now(occupancy, root.get_time(), position)
     for j, object_id in enumerate(occupancy.object_ids):
-        row[f"{object_id}_radius"] = float(radii[j, 0])
+        row[f"{object_id}_radius"] = float(radii[j])
         row[f"{object_id}_clearance"] = float(clearance[j])
         if occupancy.classes:
             row[f"{object_id}_class"] = occupancy.classes[j]

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pss_drake.events import Tracks
-from pss_drake.occupancy import Occupancy, interpolate
+from pss_drake.occupancy import Occupancy, disks_now
 
 
 @dataclass(frozen=True)
@@ -73,8 +73,7 @@ def lost_objects_holding(
     first."""
     if occupancy.is_whole_plane or occupancy.n_objects == 0:
         return []
-    centres, radii = interpolate(occupancy, np.array([t]))
-    clearance = np.linalg.norm(centres[:, 0] - position, axis=1) - radii[:, 0]
+    centres, _, clearance = disks_now(occupancy, t, position)
     found = []
     for j, object_id in enumerate(occupancy.object_ids):
         if clearance[j] >= config.inside:
@@ -87,7 +86,7 @@ def lost_objects_holding(
             continue
         if not t - float(track.last_seen) > config.stale_age:
             continue
-        found.append((float(clearance[j]), object_id, np.asarray(centres[j, 0], dtype=float)))
+        found.append((float(clearance[j]), object_id, centres[j].copy()))
     return sorted(found, key=lambda item: item[0])
 
 

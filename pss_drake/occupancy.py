@@ -185,3 +185,15 @@ def interpolate(occupancy: Occupancy, tau: np.ndarray) -> tuple[np.ndarray, np.n
     )
     r = occupancy.radii[:, i] * (1.0 - w)[None, :] + occupancy.radii[:, i + 1] * w[None, :]
     return c, r
+
+
+def disks_now(
+    occupancy: Occupancy, t: float, position: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The disks at time ``t`` and how far a planar ``position`` (2,) is from each: centres
+    (n_obj, 2), radii (n_obj,) and clearances (n_obj,) [m], the distance from ``position`` to
+    the disk's edge (negative inside it; no robot radius). The occupancy must be valid."""
+    centres, radii = interpolate(occupancy, np.array([float(t)]))
+    centres, radii = centres[:, 0], radii[:, 0]
+    clearance = np.linalg.norm(centres - np.asarray(position, dtype=float), axis=1) - radii
+    return centres, radii, clearance
