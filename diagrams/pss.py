@@ -110,7 +110,9 @@ def pss_perception(
         # calibration scored it (EventPredictor's "tracks" output), not the tracker's latest.
         builder.Connect(predictor.GetOutputPort("tracks"), occupancy.GetInputPort("tracks"))
         if look_at_lost and ctx.heading_reference is not None:
-            look = builder.AddNamedSystem("look_at_lost", LookAtLost())
+            # Only objects that roll on once lost are looked for (pss_drake.looking).
+            rolling = [o.object_id for o in objects if o.shape == "sphere"]
+            look = builder.AddNamedSystem("look_at_lost", LookAtLost(look_for=rolling))
             builder.Connect(ctx.planar_state, look.GetInputPort("planar_state"))
             builder.Connect(tracker.GetOutputPort("tracks"), look.GetInputPort("tracks"))
             builder.Connect(occupancy.GetOutputPort("occupancy"), look.GetInputPort("occupancy"))

@@ -1318,9 +1318,10 @@ def predicted_occupancy(
     try:
         forecasts = forecast(prediction, tracks, inventory, config, future_times=s)
         rho = np.zeros((len(ids), s.size))
-        classes = ()
+        # The classes are recorded without a calibration too (pss_no_conformal's occupancy
+        # says which disks are of lost objects, for LookAtLost and the trace).
+        classes = tuple(answer_classes(prediction, tracks, inventory, forecasts, region))
         if calibration is not None:
-            classes = tuple(answer_classes(prediction, tracks, inventory, forecasts, region))
             rho = np.stack(
                 [calibration.rho(j, t_k, s, c) for j, c in zip(ids, classes, strict=True)]
             )

@@ -27,9 +27,10 @@ class Occupancy:
     - ``t_k``: observation time the prediction was made from [s].
     - ``valid``: ``False`` means the whole plane is occupied (invalid or missing prediction).
     - ``object_ids``: n_obj names, for diagnostics.
-    - ``classes``: per object, the event class its conformal radius was looked up under
-      (:func:`~pss_drake.conformal.answer_class`: ``"still"``, ``"lost"``, ...), for
-      diagnostics; empty when no calibration gave the radii.
+    - ``classes``: per object, the event class of its answer
+      (:func:`~pss_drake.conformal.answer_class`: ``"still"``, ``"lost"``, ...), under which
+      a calibration looks its conformal radius up; a predicted occupancy has them with or
+      without a calibration, others (current geometry, the whole plane) none.
 
     Construction validates shapes and values and raises ``ValueError`` saying what to fix.
     """

@@ -3,6 +3,8 @@ from view, toward where the prediction takes that object to be."""
 
 from __future__ import annotations
 
+from collections.abc import Collection
+
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, Context, EventStatus, LeafSystem, State
 
@@ -41,12 +43,20 @@ class LookAtLost(LeafSystem):
     - ``heading_reference``: desired yaw, rad (the locomotion command's input).
 
     The choice is abstract state (:class:`~pss_drake.looking.LookState`), updated at
-    ``config.period``.
+    ``config.period``. ``look_for``: the objects that may be looked for (None: any; the PSS
+    chain passes the inventory's spheres, the objects that roll on once lost).
     """
 
-    def __init__(self, *, route_heading: float = 0.0, config: LookConfig | None = None) -> None:
+    def __init__(
+        self,
+        *,
+        route_heading: float = 0.0,
+        config: LookConfig | None = None,
+        look_for: Collection[str] | None = None,
+    ) -> None:
         super().__init__()
         self._config = config or LookConfig()
+        self._look_for = None if look_for is None else frozenset(look_for)
         self._route_heading = float(route_heading)
         self._planar = self.DeclareVectorInputPort("planar_state", 4)
         self._tracks = self.DeclareAbstractInputPort("tracks", AbstractValue.Make(Tracks(0.0)))
@@ -68,6 +78,11 @@ class LookAtLost(LeafSystem):
     def config(self) -> LookConfig:
         return self._config
 
+    @property
+    def look_for(self) -> frozenset[str] | None:
+        """The objects that may be looked for (None: any)."""
+        return self._look_for
+
     def look(self, context: Context) -> LookState:
         """The current choice in ``context`` (this system's context)."""
         return context.get_abstract_state(self._state).get_value()
@@ -86,6 +101,7 @@ class LookAtLost(LeafSystem):
             occupancy=occupancy,
             route_heading=self._route_heading,
             config=self._config,
+            look_for=self._look_for,
         )
         state.get_mutable_abstract_state(self._state).set_value(look)
         return EventStatus.Succeeded()

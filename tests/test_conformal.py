@@ -805,7 +805,8 @@ def test_a_class_split_calibration_looks_sigma_up_under_the_answer_class():
     assert answer_class(PREDICTION, TRACKS, "ball") == "moving"
     occ = predicted_occupancy(PREDICTION, unseen, [PANEL, placed], cal)
     assert occ.classes == ("moving", "unseen"), "the occupancy says what each radius was"
-    assert predicted_occupancy(PREDICTION, unseen, [PANEL, placed]).classes == ()
+    no_margin = predicted_occupancy(PREDICTION, unseen, [PANEL, placed])
+    assert no_margin.classes == ("moving", "unseen"), "without a calibration too"
     at = np.isclose(occ.times - T_K, 0.5)
     spread = forecast(PREDICTION, unseen, [placed], future_times=occ.times - T_K)[0].spread[at]
     np.testing.assert_allclose(

@@ -26,12 +26,15 @@ def _track(object_id, last_seen, seen=False, at=(2.0, 2.0, 0.2)):
     )
 
 
-def _occupancy(centres, radii, ids, t=5.0):
-    """Disks held over [t - 1, t + 1]."""
+def _occupancy(centres, radii, ids, t=5.0, classes=None):
+    """Disks held over [t - 1, t + 1], of class lost unless ``classes`` says otherwise."""
     centres = np.asarray(centres, dtype=float)
     c = np.repeat(centres[:, None, :], 2, axis=1)
     r = np.repeat(np.asarray(radii, dtype=float)[:, None], 2, axis=1)
-    return Occupancy(c, r, np.array([t - 1.0, t + 1.0]), t - 1.0, object_ids=ids)
+    classes = ("lost",) * len(ids) if classes is None else classes
+    return Occupancy(
+        c, r, np.array([t - 1.0, t + 1.0]), t - 1.0, object_ids=ids, classes=classes
+    )
 
 
 STILL = np.array([0.0, 0.0, 0.0, 0.0])
@@ -66,7 +69,7 @@ def test_a_robot_stopped_inside_a_lost_objects_disk_turns_toward_the_disk():
 
 @pytest.mark.parametrize(
     "case",
-    ["walking", "seen", "fresh", "outside", "whole plane", "never seen"],
+    ["walking", "seen", "fresh", "outside", "whole plane", "never seen", "at rest", "no class"],
 )
 def test_it_faces_along_the_route_otherwise(case):
     kwargs = {}
@@ -80,6 +83,10 @@ def test_it_faces_along_the_route_otherwise(case):
         kwargs["occupancy"] = _occupancy([[0.0, -3.0]], [2.0], ("ball",))
     elif case == "whole plane":
         kwargs["occupancy"] = whole_plane(4.0, ("ball",))
+    elif case == "at rest":  # answered lying out of view: where the answer says
+        kwargs["occupancy"] = _occupancy([[0.0, -1.0]], [2.0], ("ball",), classes=("grounded",))
+    elif case == "no class":  # an occupancy that does not say (current geometry)
+        kwargs["occupancy"] = _occupancy([[0.0, -1.0]], [2.0], ("ball",), classes=())
     else:
         empty = ObjectTrack(
             "ball", np.zeros(0), np.zeros((0, 3)), np.ones(3), np.zeros(3), False, np.nan
