@@ -14,7 +14,7 @@ conformal margin.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 from pss_drake.calibration_runs import workspace
 from pss_drake.cbf import FilterConfig
@@ -22,7 +22,7 @@ from pss_drake.conformal import Calibration, CalibrationSet, shipped_calibration
 from pss_drake.predictors.base import Predictor
 from pss_drake.predictors.oracle import OraclePredictor
 from pss_drake.predictors.world_model import WorldModelPredictor
-from pss_drake.scenarios.base import CaseSpec, placed_inventory
+from pss_drake.scenarios.base import CaseSpec, SceneObject, placed_inventory
 from pss_drake.systems.conformal import ConformalOccupancy
 from pss_drake.systems.heading import LookAtLost
 from pss_drake.systems.perception import ObjectTracker, PrivilegedTracks, RgbdCamera
@@ -45,6 +45,20 @@ def pss_filter_config(case: CaseSpec) -> FilterConfig:
     return dataclasses.replace(paper_filter_config(case), hold_violated=True)
 
 
+LOOK_FOR = ("rolling", "any")
+"""Whose lost disks :class:`LookAtLost` may look into (:func:`pss_perception`'s
+``look_for``): the objects that roll on once lost (the inventory's spheres), or any."""
+
+
+def looked_for(objects: Sequence[SceneObject], look_for: str) -> list[str] | None:
+    """The ids of ``objects`` that ``look_for`` (:data:`LOOK_FOR`) names; None: any."""
+    if look_for == "any":
+        return None
+    if look_for == "rolling":
+        return [o.object_id for o in objects if o.shape == "sphere"]
+    raise ValueError(f"look_for must be one of {LOOK_FOR}, got {look_for!r}")
+
+
 def pss_perception(
     make_predictor: Callable[[PerceptionContext], Predictor],
     *,
@@ -52,15 +66,20 @@ def pss_perception(
     latency: float = 0.0,
     privileged_tracks: bool = False,
     look_at_lost: bool = False,
+    look_for: str = "rolling",
 ) -> Callable[[PerceptionContext], ConformalOccupancy]:
     """A ``perception`` function for :func:`build_episode` with the given backend.
 
     ``privileged_tracks`` replaces the camera and tracker by exact simulator tracks (for
     the oracle upper bound only). ``look_at_lost`` lets :class:`LookAtLost` steer the heading
-    (a robot standing inside the disk of an object lost from view turns to look for it).
-    Off by default, the robot facing along the route: the shipped calibration was made so, and
-    under the rule it covers 226 / 300 held-out trajectories (the views it adds change the
-    tracking errors; a calibration made with it has ``q_hat`` 1.544, README "Results")."""
+    (a robot standing still inside the *lost* disk of an object out of view turns to look for
+    it); ``look_for`` (:data:`LOOK_FOR`) says whose disks: ``"rolling"`` the inventory's
+    spheres, which the answers take to roll on once lost (:mod:`pss_drake.looking`), ``"any"``
+    every object. Off by default, the robot facing along the route: the shipped calibration
+    was made so, and with it neither variant reaches the goal in the 84 hazardous
+    configurations the target asks for (README "Results"), before any recalibration."""
+    if look_for not in LOOK_FOR:
+        raise ValueError(f"look_for must be one of {LOOK_FOR}, got {look_for!r}")
 
     def add(ctx: PerceptionContext) -> ConformalOccupancy:
         builder, objects = ctx.builder, ctx.scene.objects
@@ -110,9 +129,9 @@ def pss_perception(
         # calibration scored it (EventPredictor's "tracks" output), not the tracker's latest.
         builder.Connect(predictor.GetOutputPort("tracks"), occupancy.GetInputPort("tracks"))
         if look_at_lost and ctx.heading_reference is not None:
-            # Only objects that roll on once lost are looked for (pss_drake.looking).
-            rolling = [o.object_id for o in objects if o.shape == "sphere"]
-            look = builder.AddNamedSystem("look_at_lost", LookAtLost(look_for=rolling))
+            look = builder.AddNamedSystem(
+                "look_at_lost", LookAtLost(look_for=looked_for(objects, look_for))
+            )
             builder.Connect(ctx.planar_state, look.GetInputPort("planar_state"))
             builder.Connect(tracker.GetOutputPort("tracks"), look.GetInputPort("tracks"))
             builder.Connect(occupancy.GetOutputPort("occupancy"), look.GetInputPort("occupancy"))
@@ -165,11 +184,15 @@ def build_pss_episode(
     meshcat=None,
     calibration: CalibrationSet | None = None,
     latency: float = 0.0,
+    look_at_lost: bool = False,
+    look_for: str = "rolling",
 ) -> Episode:
     """``pss``: camera, tracker, the world-model predictor at 1 Hz and the conformal
     occupancy with the calibrated margin ``rho = q_hat sigma`` of the case's scenario
     (``calibration`` None: the shipped one, :func:`~pss_drake.conformal.shipped_calibration`),
-    filtered by the Backup CBF. ``latency`` delays each answer (keeping its ``t_k``)."""
+    filtered by the Backup CBF. ``latency`` delays each answer (keeping its ``t_k``).
+    ``look_at_lost``, ``look_for``: the heading rule of :func:`pss_perception`, off in the
+    method."""
     calibration = calibration if calibration is not None else shipped_calibration()
     return build_episode(
         case,
@@ -177,7 +200,11 @@ def build_pss_episode(
         pose_index=pose_index,
         meshcat=meshcat,
         perception=pss_perception(
-            world_model_predictor, calibration=calibration.part(case.scenario), latency=latency
+            world_model_predictor,
+            calibration=calibration.part(case.scenario),
+            latency=latency,
+            look_at_lost=look_at_lost,
+            look_for=look_for,
         ),
         filter_config=pss_filter_config(case),
     )

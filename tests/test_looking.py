@@ -145,3 +145,19 @@ def test_the_rule_is_opt_in_and_the_methods_face_the_route():
     assert isinstance(looking.diagram.GetSubsystemByName("look_at_lost"), LookAtLost)
     with pytest.raises(RuntimeError):
         looking.diagram.GetSubsystemByName("heading_reference")
+
+
+def test_look_for_names_the_spheres_or_any_object_and_refuses_anything_else():
+    from pss_drake.diagrams.episode import build_episode
+    from pss_drake.diagrams.pss import LOOK_FOR, oracle_predictor, pss_perception
+    from pss_drake.scenarios.registry import case_by_id
+
+    case = case_by_id("stack_00")
+    expected = {"rolling": frozenset({"target", "ball"}), "any": None}
+    assert set(expected) == set(LOOK_FOR)
+    for look_for, ids in expected.items():
+        perception = pss_perception(oracle_predictor, look_at_lost=True, look_for=look_for)
+        episode = build_episode(case, "pss_looking", perception=perception)
+        assert episode.diagram.GetSubsystemByName("look_at_lost").look_for == ids
+    with pytest.raises(ValueError, match="look_for must be one of"):
+        pss_perception(oracle_predictor, look_at_lost=True, look_for="boxes")
