@@ -9,13 +9,14 @@ object again. In the 40 hazardous stack configurations the robot stood 116 s ins
 disks of the target (and 123 s inside its moving disk), most of it from 5-8 s to the horizon.
 
 The rule: while the robot stands still (planar speed below :attr:`LookConfig.still_speed`)
-inside a *lost* disk (``Occupancy.classes``) of an object that is not in view and was last seen
-more than :attr:`LookConfig.stale_age` ago, turn toward the centre of its disk now (where the prediction
-in force takes it to be: a lost ball rolled on at its last measured velocity), and hold that
-heading for :attr:`LookConfig.dwell` (more than the predictor's 1 s period, so an answer is
-made from what the turn shows); otherwise face along the route. Of several such objects it
-looks for the one whose disk reaches deepest into the robot. The planar state's velocity is
-the commanded one (the filter's state), zero once the filter has braked the robot.
+inside a *lost* disk (``Occupancy.classes``) of an object that is not in view and was last
+seen more than :attr:`LookConfig.stale_age` ago, turn toward the centre of its disk now (where
+the prediction in force takes it to be: a lost ball rolled on at its last measured velocity),
+and hold that heading for :attr:`LookConfig.dwell` (more than the predictor's 1 s period,
+so an answer is made from what the turn shows); otherwise face along the route. Of several
+such objects it looks for the one whose disk reaches deepest into the robot. The planar
+state's velocity is the commanded one (the filter's state), zero once the filter has braked
+the robot.
 
 Only lost disks, and only of objects that roll (``look_for``: the inventory's spheres). An
 object answered at rest out of view (the ceiling's panel lying where it fell, a block passed

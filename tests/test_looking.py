@@ -32,9 +32,7 @@ def _occupancy(centres, radii, ids, t=5.0, classes=None):
     c = np.repeat(centres[:, None, :], 2, axis=1)
     r = np.repeat(np.asarray(radii, dtype=float)[:, None], 2, axis=1)
     classes = ("lost",) * len(ids) if classes is None else classes
-    return Occupancy(
-        c, r, np.array([t - 1.0, t + 1.0]), t - 1.0, object_ids=ids, classes=classes
-    )
+    return Occupancy(c, r, np.array([t - 1.0, t + 1.0]), t - 1.0, object_ids=ids, classes=classes)
 
 
 STILL = np.array([0.0, 0.0, 0.0, 0.0])
