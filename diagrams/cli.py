@@ -23,6 +23,10 @@ COMMANDS = {
     "benchmark": ("pss_drake.diagrams.benchmark_cli", "run many episodes (resumable)"),
     "summarize": ("pss_drake.diagrams.summary", "safe rates with intervals, table, chart"),
     "plot": ("pss_drake.diagrams.trace", "plot an episode trace written by `episode --trace`"),
+    "standstill": (
+        "pss_drake.diagrams.standstill",
+        "where robots stood still in episode traces, and whose disk held them",
+    ),
 }
 BENCHES = {
     "locomotion": ("pss_drake.diagrams.bench_locomotion", "falls, tracking, braking, speed"),

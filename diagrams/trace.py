@@ -14,8 +14,10 @@ predictions_accepted, predictions_rejected, occupancy_whole, nearest``
 (the filter and prediction columns are empty where the episode has no filter or
 predictor), and per object of the occupancy, ``<id>_radius`` (its disk's radius now, m),
 ``<id>_clearance`` (the distance from the robot's centre to that disk, m: negative inside
-it; the filter also keeps the robot's radius and margin off it) and, where a calibration
-gave the radii, ``<id>_class`` (the event class its conformal radius was looked up under).
+it; the filter also keeps the robot's radius and margin off it) and, where the occupancy is
+a predicted one (the PSS methods), ``<id>_class`` (the event class of its answer, under which
+a calibration looks its conformal radius up). ``pss-drake standstill`` adds up, over traces,
+the time the robot stood still by the disk that held it (:mod:`~pss_drake.diagrams.standstill`).
 ``nearest`` names the object of least clearance; ``occupancy_whole`` is True while the
 occupancy is the whole plane (no prediction in force: the robot brakes). They answer the
 usual question about a stopped robot: whose disk, of what class, holds it.
