@@ -78,8 +78,7 @@ def pss_perception(
     every object. Off by default, the robot facing along the route: the shipped calibration
     was made so, and with it neither variant reaches the goal in the 84 hazardous
     configurations the target asks for (README "Results"), before any recalibration."""
-    if look_for not in LOOK_FOR:
-        raise ValueError(f"look_for must be one of {LOOK_FOR}, got {look_for!r}")
+    looked_for((), look_for)  # an unknown choice is refused now, not when an episode is built
 
     def add(ctx: PerceptionContext) -> ConformalOccupancy:
         builder, objects = ctx.builder, ctx.scene.objects

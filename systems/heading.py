@@ -1,5 +1,5 @@
-"""Where the robot faces: along the route, or, stopped inside the disk of an object it has lost
-from view, toward where the prediction takes that object to be."""
+"""Where the robot faces: along the route, or, stopped inside the *lost* disk of an object out
+of view, toward where the prediction takes that object to be."""
 
 from __future__ import annotations
 
@@ -19,12 +19,12 @@ class LookAtLost(LeafSystem):
     shipped calibration was made.
 
     The robot walks facing along the route (its camera looks ahead). Once it has stood still
-    inside the disk of an object the tracker has not seen for a while (an object lost from view
-    keeps the disk of everything it might have done since, and the robot waits it out to the
-    horizon), it turns on the spot toward where the prediction takes that object to be, and
-    holds that heading long enough for the next prediction to be made from the new view; then
-    it faces along the route again. The filter acts on planar motion only, so turning changes
-    none of its constraints, only what the camera sees.
+    inside a disk answered *lost* (``Occupancy.classes``) of an object the tracker has not seen
+    for a while (such a disk keeps everything the object might have done since, and the robot
+    waits it out to the horizon), it turns on the spot toward where the prediction takes that
+    object to be, and holds that heading long enough for the next prediction to be made from
+    the new view; then it faces along the route again. The filter acts on planar motion only,
+    so turning changes none of its constraints, only what the camera sees.
 
     .. pydrake_system::
 
@@ -44,7 +44,8 @@ class LookAtLost(LeafSystem):
 
     The choice is abstract state (:class:`~pss_drake.looking.LookState`), updated at
     ``config.period``. ``look_for``: the objects that may be looked for (None: any; the PSS
-    chain passes the inventory's spheres, the objects that roll on once lost).
+    chain's default passes the inventory's spheres, the objects that roll on once lost,
+    :func:`~pss_drake.diagrams.pss.looked_for`).
     """
 
     def __init__(
