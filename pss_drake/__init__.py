@@ -5,4 +5,32 @@ needs it). Drake systems live in :mod:`pss_drake.systems`, diagram builders and 
 :mod:`pss_drake.diagrams`. Nothing under this package root imports pydrake.
 """
 
+import os
+import sys
+
 __version__ = "0.1.0"
+
+HEADLESS_GL = "egl"
+"""The OpenGL backend MuJoCo's renderer gets on a Linux machine without a display (see
+:func:`default_headless_gl`)."""
+
+
+def default_headless_gl(environ=os.environ, platform: str = sys.platform) -> str | None:
+    """Choose MuJoCo's headless OpenGL backend where the default one cannot work.
+
+    MuJoCo picks its OpenGL backend from ``MUJOCO_GL`` when it is first imported; unset, it is
+    GLFW, which needs a display, and the camera's first frame then fails. On Linux with neither
+    ``DISPLAY`` nor ``WAYLAND_DISPLAY`` set this sets ``MUJOCO_GL`` to :data:`HEADLESS_GL` and
+    returns it; a backend the user chose (``MUJOCO_GL`` set, even to another value) is kept,
+    and elsewhere nothing changes (None). It only helps if it runs before ``import mujoco``,
+    which is why the package root calls it.
+    """
+    if "MUJOCO_GL" in environ or not platform.startswith("linux"):
+        return None
+    if environ.get("DISPLAY") or environ.get("WAYLAND_DISPLAY"):
+        return None
+    environ["MUJOCO_GL"] = HEADLESS_GL
+    return HEADLESS_GL
+
+
+default_headless_gl()

@@ -28,6 +28,7 @@ with the depth.
 from __future__ import annotations
 
 import copy
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -304,9 +305,17 @@ class MujocoRgbdRenderer:
 
     def _ensure_renderer(self) -> mujoco.Renderer:
         if self._renderer is None:
-            self._renderer = mujoco.Renderer(
-                self._render_model, height=self.config.height, width=self.config.width
-            )
+            try:
+                self._renderer = mujoco.Renderer(
+                    self._render_model, height=self.config.height, width=self.config.width
+                )
+            except mujoco.FatalError as error:
+                raise RuntimeError(
+                    "MuJoCo could not make an OpenGL context for the camera "
+                    f"(MUJOCO_GL={os.environ.get('MUJOCO_GL', 'unset')}): {error}. On a "
+                    "machine without a display set MUJOCO_GL=egl before mujoco is first "
+                    "imported (importing pss_drake first does that when MUJOCO_GL is unset)"
+                ) from error
         return self._renderer
 
     def close(self) -> None:

@@ -337,3 +337,18 @@ def test_rgbd_camera_renders_at_20_hz_in_a_diagram(known):
     frame = camera.GetOutputPort("rgbd").Eval(context)
     assert frame.time == pytest.approx(0.10)
     assert (frame.segmentation == 0).sum() > 50
+
+
+def test_a_missing_opengl_context_is_a_clear_error(known, monkeypatch):
+    """Where MuJoCo cannot make a context (GLFW on a machine without a display), the first
+    frame says how to fix it instead of MuJoCo's bare FatalError."""
+    model, data = known
+
+    def no_context(*args, **kwargs):
+        raise mujoco.FatalError("an OpenGL platform library has not been loaded")
+
+    monkeypatch.setattr(mujoco, "Renderer", no_context)
+    renderer = MujocoRgbdRenderer(model, OBJECTS)
+    with pytest.raises(RuntimeError, match="MUJOCO_GL=egl") as raised:
+        renderer.render(known_state(model, data), time=0.0)
+    assert isinstance(raised.value.__cause__, mujoco.FatalError)
