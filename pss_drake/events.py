@@ -106,6 +106,20 @@ class ObjectTrack:
     seen: bool
     last_seen: float
 
+    def __post_init__(self) -> None:
+        # Own read-only copies: a track is immutable, so the copy Drake makes of an abstract
+        # state value on every update (``copy.deepcopy``) can be the track itself.
+        for name in ("times", "centroids", "extent", "velocity"):
+            array = np.array(getattr(self, name), dtype=float)
+            array.setflags(write=False)
+            object.__setattr__(self, name, array)
+
+    def __copy__(self) -> ObjectTrack:
+        return self
+
+    def __deepcopy__(self, memo) -> ObjectTrack:
+        return self
+
     @property
     def centroid(self) -> np.ndarray:
         """The latest measured centroid (3,), NaN if never seen."""
@@ -118,6 +132,15 @@ class Tracks:
 
     t: float
     tracks: tuple[ObjectTrack, ...] = field(default=())
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "tracks", tuple(self.tracks))
+
+    def __copy__(self) -> Tracks:
+        return self
+
+    def __deepcopy__(self, memo) -> Tracks:
+        return self
 
     def get(self, object_id: str) -> ObjectTrack:
         for track in self.tracks:

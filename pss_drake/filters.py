@@ -74,6 +74,18 @@ _INTERVENTION_TOLERANCE = 1e-6
 """``‖u − u_nom‖_∞`` above this [m/s²] counts as an intervention."""
 
 
+_RESULT_ARRAYS = (
+    "u",
+    "u_nom",
+    "u_backup",
+    "active_rows",
+    "active_kinds",
+    "backup_times",
+    "backup_positions",
+)
+"""The array fields of a :class:`FilterResult` (read-only)."""
+
+
 @dataclass(frozen=True, eq=False)
 class FilterResult:
     """One filter tick.
@@ -112,6 +124,20 @@ class FilterResult:
     backup_positions: np.ndarray
     qp_iterations: int = 0
     qp_refined: bool = False
+
+    def __post_init__(self) -> None:
+        # Own read-only copies: the result is then immutable, and the copy Drake makes of an
+        # abstract state value on every update (``copy.deepcopy``) can be the result itself.
+        for name in _RESULT_ARRAYS:
+            array = np.array(getattr(self, name))
+            array.setflags(write=False)
+            object.__setattr__(self, name, array)
+
+    def __copy__(self) -> FilterResult:
+        return self
+
+    def __deepcopy__(self, memo) -> FilterResult:
+        return self
 
     @property
     def ok(self) -> bool:

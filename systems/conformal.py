@@ -41,6 +41,12 @@ class ConformalOccupancy(LeafSystem):
       the inputs (cached on them). The whole plane when an input is unconnected, the
       prediction is invalid, an object is missing or the calibration gives no radius.
 
+    The occupancy is a pure function of the two inputs, both immutable, so the system keeps
+    the last one it drew and hands it out again while the same prediction and tracks (the
+    same objects) come in: Drake recomputes the port whenever the predictor's state changes,
+    with every camera frame it keeps (20 Hz), while its prediction changes at most once per
+    request (1 Hz).
+
     ``calibration`` None gives no conformal margin (the ``pss_no_conformal`` method).
     ``region`` is the workspace the calibration covers,
     :func:`~pss_drake.calibration_runs.workspace` of the case (answers that keep an object
@@ -61,6 +67,8 @@ class ConformalOccupancy(LeafSystem):
         self._calibration = calibration
         self._region = None if region is None else tuple(float(v) for v in region)
         self._config = config if config is not None else MotionConfig()
+        self._last: tuple[EventPrediction, Tracks, Occupancy] | None = None
+        """The last (prediction, tracks) drawn and their occupancy."""
         self._prediction = self.DeclareAbstractInputPort(
             "prediction",
             AbstractValue.Make(EventPrediction.invalid(0.0, "no prediction yet")),
@@ -109,7 +117,12 @@ class ConformalOccupancy(LeafSystem):
                 f"{self.get_name()}: input 'tracks' must carry a pss_drake.events.Tracks, "
                 f"got {type(tracks).__name__}"
             )
+        last = self._last
+        if last is not None and last[0] is prediction and last[1] is tracks:
+            output.set_value(last[2])
+            return
         occupancy: Occupancy = predicted_occupancy(
             prediction, tracks, self._inventory, self._calibration, self._config, self._region
         )
+        self._last = (prediction, tracks, occupancy)
         output.set_value(occupancy)

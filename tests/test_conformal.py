@@ -592,6 +592,50 @@ def test_system_unconnected_or_invalid_is_the_whole_plane():
     assert port.Eval(_fixed(system, prediction=invalid)).is_whole_plane
 
 
+def test_system_draws_each_prediction_once(monkeypatch):
+    """Drake recomputes the port whenever an input is set again; the same prediction and
+    tracks give the occupancy already drawn, a new prediction a new one."""
+    import pss_drake.systems.conformal as module
+
+    drawn = []
+
+    def counted(*args, **kwargs):
+        drawn.append(args[0])
+        return predicted_occupancy(*args, **kwargs)
+
+    monkeypatch.setattr(module, "predicted_occupancy", counted)
+    system = ConformalOccupancy(inventory=[PANEL, BALL], calibration=_calibration())
+    port = system.GetOutputPort("occupancy")
+    context = _fixed(system)
+    first = port.Eval(context)
+    system.GetInputPort("tracks").FixValue(context, AbstractValue.Make(TRACKS))  # invalidates
+    assert port.Eval(context) is first and len(drawn) == 1
+    later = dataclasses.replace(PREDICTION, t_k=T_K + 0.5)
+    system.GetInputPort("prediction").FixValue(context, AbstractValue.Make(later))
+    occ = port.Eval(context)
+    assert len(drawn) == 2 and occ.t_k == later.t_k
+    np.testing.assert_array_equal(
+        occ.radii, predicted_occupancy(later, TRACKS, [PANEL, BALL], _calibration()).radii
+    )
+
+
+def test_tracks_and_filter_results_are_immutable_and_copy_as_themselves():
+    """Drake copies abstract state on every update; immutable values make that free."""
+    import copy
+
+    track = TRACKS.tracks[0]
+    assert copy.deepcopy(TRACKS) is TRACKS and copy.deepcopy(track) is track
+    for name in ("times", "centroids", "extent", "velocity"):
+        with pytest.raises(ValueError, match="read-only"):
+            getattr(track, name)[...] = 0.0
+    from pss_drake.filters import FilterResult
+
+    result = FilterResult.initial(1.0)
+    assert copy.deepcopy(result) is result
+    with pytest.raises(ValueError, match="read-only"):
+        result.u[0] = 1.0
+
+
 # ----------------------------------------------------------------------------- event classes
 
 
