@@ -29,11 +29,13 @@ EPISODES_PER_WORKER = 25
 
 @dataclass(frozen=True)
 class Configuration:
-    """One episode to run: a base case, a pose variation, a method."""
+    """One episode to run: a base case, a pose variation, a method, and for a calibrated
+    method the calibration file to use instead of the shipped one (None: the shipped one)."""
 
     case: CaseSpec
     pose_index: int
     method: str
+    calibration: str | None = None
 
     @property
     def key(self) -> tuple[str, str]:
@@ -41,10 +43,23 @@ class Configuration:
 
 
 def configurations(
-    cases: Iterable[CaseSpec], methods: Iterable[str], poses: int = N_POSES
+    cases: Iterable[CaseSpec],
+    methods: Iterable[str],
+    poses: int = N_POSES,
+    calibration: str | Path | None = None,
 ) -> list[Configuration]:
+    """Every (case, pose, method); ``calibration`` (a file) goes to the calibrated methods
+    (:data:`~pss_drake.diagrams.methods.CALIBRATED_METHODS`), the others need none."""
+    from pss_drake.diagrams.methods import CALIBRATED_METHODS
+
     methods = list(methods)
-    return [Configuration(c, p, m) for c in cases for p in range(poses) for m in methods]
+    path = None if calibration is None else str(calibration)
+    return [
+        Configuration(c, p, m, path if m in CALIBRATED_METHODS else None)
+        for c in cases
+        for p in range(poses)
+        for m in methods
+    ]
 
 
 def read_rows(directory: Path) -> list[dict]:
@@ -116,10 +131,25 @@ def run_configuration(config: Configuration) -> dict:
         from pss_drake.diagrams.episode import run_episode
         from pss_drake.diagrams.methods import build_method_episode
 
-        episode = build_method_episode(config.case, config.method, pose_index=config.pose_index)
-        return run_episode(episode)
+        episode = build_method_episode(
+            config.case,
+            config.method,
+            pose_index=config.pose_index,
+            calibration=config.calibration,
+        )
+        return _with_calibration(config, run_episode(episode))
     except Exception as error:  # noqa: BLE001 - every failure must become a row
-        return error_row(config, error)
+        return _with_calibration(config, error_row(config, error))
+
+
+def _with_calibration(config: Configuration, row: dict) -> dict:
+    """``row`` with the calibration it was run with (:func:`calibration_label`), for a
+    calibrated method."""
+    from pss_drake.diagrams.methods import CALIBRATED_METHODS, calibration_label
+
+    if config.method in CALIBRATED_METHODS:
+        row = {**row, "calibration": calibration_label(config.calibration)}
+    return row
 
 
 def _local(pending: list[Configuration], workers: int) -> Iterator[dict]:
@@ -172,6 +202,25 @@ def _ray(pending: list[Configuration], workers: int, address: str | None) -> Ite
             ray.shutdown()
 
 
+def _calibration_conflicts(rows: list[dict], configs: list[Configuration]) -> list[str]:
+    """The calibrated methods whose rows in a folder were run with another calibration than
+    these configurations' (rows of older versions, without the field, are not judged)."""
+    from pss_drake.diagrams.methods import CALIBRATED_METHODS, calibration_label
+
+    paths = {c.method: c.calibration for c in configs if c.method in CALIBRATED_METHODS}
+    wanted = {method: calibration_label(path) for method, path in paths.items()}
+    held = {
+        (r["method"], r["calibration"])
+        for r in rows
+        if r.get("method") in wanted and "calibration" in r
+    }
+    return sorted(
+        f"{method} rows with {label}, this run's {wanted[method]}"
+        for method, label in held
+        if label != wanted[method]
+    )
+
+
 class ResultsFolderError(ValueError):
     """A results folder that cannot take these configurations' rows."""
 
@@ -186,8 +235,10 @@ def run_batch(
     progress: bool = True,
 ) -> dict:
     """Run every configuration without a finished row; return counts. Raises
-    :class:`ResultsFolderError` if ``out`` holds rows of cases generated from another seed:
-    base case ids repeat across seeds, so those rows would pass for these cases' own."""
+    :class:`ResultsFolderError` if ``out`` holds rows of cases generated from another seed
+    (base case ids repeat across seeds, so those rows would pass for these cases' own), or
+    rows of a calibrated method run with another calibration (a row records its
+    calibration's :func:`~pss_drake.diagrams.methods.calibration_label`)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rows = read_rows(out)
@@ -197,6 +248,12 @@ def run_batch(
         raise ResultsFolderError(
             f"{out} holds rows of cases generated from seed(s) {sorted(held)}, and this"
             f" run's come from {sorted(seeds)}; base case ids repeat across seeds, so use"
+            " another --out"
+        )
+    conflicts = _calibration_conflicts(rows, configs)
+    if conflicts:
+        raise ResultsFolderError(
+            f"{out} holds rows run with another calibration ({'; '.join(conflicts)}); use"
             " another --out"
         )
     done = {

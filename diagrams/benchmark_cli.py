@@ -70,6 +70,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="run 30 fresh base cases generated from this seed instead of the committed ones",
     )
+    parser.add_argument(
+        "--calibration",
+        type=Path,
+        default=None,
+        help="a calibration file (pss-drake calibrate --out) for pss instead of the shipped one",
+    )
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--executor", choices=("local", "ray"), default="local")
     parser.add_argument(
@@ -86,7 +92,16 @@ def main(args: argparse.Namespace) -> int:
         unknown = wanted - {c.case_id for c in cases} - set(SCENARIOS)
         if unknown:
             raise SystemExit(f"unknown cases: {sorted(unknown)} (see `pss-drake cases`)")
-    configs = configurations(cases, args.methods, poses=args.poses)
+    if args.calibration is not None:
+        from .methods import CALIBRATED_METHODS, calibration_file
+
+        if not set(args.methods) & set(CALIBRATED_METHODS):
+            raise SystemExit(
+                f"--calibration: none of {args.methods} uses a calibration"
+                f" ({', '.join(CALIBRATED_METHODS)} do)"
+            )
+        calibration_file(args.calibration)  # a bad file stops here, not in every episode
+    configs = configurations(cases, args.methods, poses=args.poses, calibration=args.calibration)
     start = time.perf_counter()
     try:
         counts = run_batch(

@@ -32,6 +32,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="log time series (state, u_nom, u, margins, predictions) to this parquet file",
     )
     parser.add_argument(
+        "--calibration",
+        type=Path,
+        default=None,
+        help="a calibration file (pss-drake calibrate --out) for pss instead of the shipped one",
+    )
+    parser.add_argument(
         "--full",
         action="store_true",
         help="simulate the whole horizon even after the goal is reached",
@@ -45,7 +51,9 @@ def main(args: argparse.Namespace) -> int:
         from pss_drake.systems.meshcat_visualizer import start_meshcat
 
         meshcat = start_meshcat()
-    episode = build_method_episode(case, args.method, pose_index=args.pose, meshcat=meshcat)
+    episode = build_method_episode(
+        case, args.method, pose_index=args.pose, meshcat=meshcat, calibration=args.calibration
+    )
     visualizer = episode.systems.get("visualizer")
     if visualizer is not None:
         visualizer.start_recording()

@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import hashlib
+from functools import lru_cache
+from pathlib import Path
+
+from pss_drake.conformal import CalibrationSet, load_calibration
 from pss_drake.scenarios.base import CaseSpec
 
 from .episode import BASELINES, Episode, build_episode
@@ -12,6 +17,42 @@ predictor) with the shipped conformal calibration; ``pss_no_conformal`` the same
 without the conformal margin; ``pss_oracle`` the chain with privileged future positions (an
 upper-bound ablation, never a PSS result); ``omnivla`` the learned navigation baseline (needs
 a local checkpoint, see :func:`unavailable_reason`)."""
+CALIBRATED_METHODS = ("pss",)
+"""The methods whose margin comes from a conformal calibration (``calibration`` of
+:func:`build_method_episode`); the others have none to swap."""
+SHIPPED = "shipped"
+"""The name :func:`calibration_label` gives the shipped calibration."""
+
+
+@lru_cache(maxsize=4)
+def _load(path: str, mtime_ns: int) -> CalibrationSet:
+    return load_calibration(path)
+
+
+def calibration_file(path: str | Path) -> CalibrationSet:
+    """The calibration set in ``path`` (read once per process while the file is unchanged);
+    raises :class:`~pss_drake.conformal.CalibrationError` for a file that is not one."""
+    path = Path(path)
+    if not path.is_file():
+        from pss_drake.conformal import CalibrationError
+
+        raise CalibrationError(f"no calibration file {path}")
+    return _load(str(path.resolve()), path.stat().st_mtime_ns)
+
+
+def calibration_label(path: str | Path | None) -> str:
+    """What a result row records of its calibration: the file's path (:data:`SHIPPED` for the
+    shipped one) and the first 12 hex digits of its sha256, so a file changed between two
+    runs is another label."""
+    if path is None:
+        from importlib.resources import files
+
+        from pss_drake.conformal import SHIPPED_CALIBRATION
+
+        name, data = SHIPPED, files("pss_drake.models").joinpath(SHIPPED_CALIBRATION).read_bytes()
+    else:
+        name, data = str(path), Path(path).read_bytes()
+    return f"{name}@{hashlib.sha256(data).hexdigest()[:12]}"
 
 
 def unavailable_reason(method: str) -> str | None:
@@ -29,11 +70,26 @@ def unavailable_reason(method: str) -> str | None:
 
 
 def build_method_episode(
-    case: CaseSpec, method: str, *, pose_index: int = 0, meshcat=None
+    case: CaseSpec,
+    method: str,
+    *,
+    pose_index: int = 0,
+    meshcat=None,
+    calibration: str | Path | CalibrationSet | None = None,
 ) -> Episode:
-    """The episode diagram of ``method`` on ``case``."""
+    """The episode diagram of ``method`` on ``case``. ``calibration`` (a calibration set or
+    the path of a file ``pss-drake calibrate`` wrote; None: the shipped one) replaces the
+    shipped calibration of a method in :data:`CALIBRATED_METHODS`; any other method raises
+    ``ValueError`` if given one."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; available: {', '.join(METHODS)}")
+    if calibration is not None and method not in CALIBRATED_METHODS:
+        raise ValueError(
+            f"method {method!r} uses no conformal calibration; only"
+            f" {', '.join(CALIBRATED_METHODS)} take one"
+        )
+    if isinstance(calibration, str | Path):
+        calibration = calibration_file(calibration)
     if method == "pss_oracle":
         from .pss import build_pss_oracle_episode
 
@@ -45,7 +101,9 @@ def build_method_episode(
     if method == "pss":
         from .pss import build_pss_episode
 
-        return build_pss_episode(case, pose_index=pose_index, meshcat=meshcat)
+        return build_pss_episode(
+            case, pose_index=pose_index, meshcat=meshcat, calibration=calibration
+        )
     if method == "pss_no_conformal":
         from .pss import build_pss_no_conformal_episode
 
