@@ -202,6 +202,16 @@ def write_results_csv(rows: list[dict], path: Path) -> Path:
     return path
 
 
+def calibration_lines(rows: list[dict]) -> list[str]:
+    """One line per method whose rows record a calibration (``calibration``, see
+    :func:`~pss_drake.diagrams.methods.calibration_label`): which one its figures are of."""
+    labels: dict[str, set[str]] = {}
+    for r in rows:
+        if r.get("calibration"):
+            labels.setdefault(r["method"], set()).add(r["calibration"])
+    return [f"{m}: calibration {', '.join(sorted(v))}" for m, v in sorted(labels.items())]
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("directory", type=Path, help="a benchmark output folder")
     parser.add_argument("--json", action="store_true", help="print one JSON object last")
@@ -214,6 +224,9 @@ def main(args: argparse.Namespace) -> int:
         return 1
     summary = summarize_rows(rows)
     table = markdown_table(summary)
+    notes = calibration_lines(rows)
+    if notes:
+        table += "\n\n" + "\n".join(f"- {line}" for line in notes)
     (args.directory / "summary.md").write_text(table + "\n")
     png = bar_chart(summary, args.directory / "safe_rate.png")
     (args.directory / "summary.json").write_text(json.dumps(summary, indent=2))

@@ -262,6 +262,8 @@ def test_cluster_bootstrap_and_summary(tmp_path, capsys):
                 # Method a's pose-0 robots detour 0.8 m off the route: their bodies leave the
                 # 1 m workspace. Method b's rows do not record it.
                 offset = {"max_route_offset": 0.8 if pose == 0 else 0.1} if method == "a" else {}
+                if method == "b":
+                    offset["calibration"] = "mine.json@0123456789ab"
                 append_row(
                     tmp_path,
                     {
@@ -288,6 +290,7 @@ def test_cluster_bootstrap_and_summary(tmp_path, capsys):
     assert a["left_workspace_rate"] == pytest.approx(0.2) and b["left_workspace_rate"] is None
     assert (tmp_path / "safe_rate.png").read_bytes()[:4] == b"\x89PNG"
     assert "| a | stack |" in (tmp_path / "summary.md").read_text()
+    assert "- b: calibration mine.json@0123456789ab" in (tmp_path / "summary.md").read_text()
     assert (tmp_path / "results.csv").read_text().startswith("case_id,base_case,")
     values = np.r_[np.ones(25), np.zeros(25)]
     clusters = np.repeat(np.arange(10), 5)
