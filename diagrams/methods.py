@@ -6,7 +6,12 @@ import hashlib
 from functools import lru_cache
 from pathlib import Path
 
-from pss_drake.conformal import CalibrationSet, load_calibration
+from pss_drake.conformal import (
+    SHIPPED_CALIBRATION,
+    CalibrationError,
+    CalibrationSet,
+    load_calibration,
+)
 from pss_drake.scenarios.base import CaseSpec
 
 from .episode import BASELINES, Episode, build_episode
@@ -34,8 +39,6 @@ def calibration_file(path: str | Path) -> CalibrationSet:
     raises :class:`~pss_drake.conformal.CalibrationError` for a file that is not one."""
     path = Path(path)
     if not path.is_file():
-        from pss_drake.conformal import CalibrationError
-
         raise CalibrationError(f"no calibration file {path}")
     return _load(str(path.resolve()), path.stat().st_mtime_ns)
 
@@ -46,8 +49,6 @@ def calibration_label(path: str | Path | None) -> str:
     runs is another label."""
     if path is None:
         from importlib.resources import files
-
-        from pss_drake.conformal import SHIPPED_CALIBRATION
 
         name, data = SHIPPED, files("pss_drake.models").joinpath(SHIPPED_CALIBRATION).read_bytes()
     else:
