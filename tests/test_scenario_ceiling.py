@@ -169,6 +169,26 @@ def test_damage_follows_the_load_and_a_worn_support_sags(cases):
     assert 3.0 < (extra[0] - d0) / 1.0 / rate[0] < 7.0
 
 
+def test_the_support_welds_rows_lead_the_constraint_rows(cases):
+    """SupportDamage reads each weld's force among the first ``ne`` constraint rows: MuJoCo
+    orders them equality first. Checked in the scene with the Go1 on the floor (its contacts
+    add rows after them), at the first step and 4 s later."""
+    from pss_drake.diagrams.episode import episode_scene
+
+    case = _hazardous(cases)[0]
+    _, go1 = episode_scene(case)
+    model = go1.model
+    data = mujoco.MjData(model)
+    data.qpos[:] = go1.standing_qpos((case.start_x, 0.0))
+    for steps in (1, 2000):
+        for _ in range(steps):
+            mujoco.mj_step(model, data)
+        types = data.efc_type[: data.nefc]
+        assert data.ne >= 6 and data.nefc > data.ne  # two welds of 6 rows, and contacts
+        assert np.all(types[: data.ne] == ceiling.EQUALITY)
+        assert not np.any(types[data.ne :] == ceiling.EQUALITY)
+
+
 def test_process_state_is_in_the_world_state(cases):
     case = _hazardous(cases)[0]
     scene, model, world = _world(case)

@@ -161,6 +161,7 @@ class _Ids:
     panel: int
     stiff: np.ndarray  # (2,) stiff welds, SIDES order
     soft: np.ndarray  # (2,) softened welds
+    load_ref: float  # the load of one support holding half the panel's weight, N
 
 
 class SupportDamage(WorldProcess):
@@ -209,6 +210,7 @@ class SupportDamage(WorldProcess):
             panel=model.body(p + "panel").id,
             stiff=np.array([eq(f"support_{s}") for s in SIDES]),
             soft=np.array([eq(f"support_{s}_soft") for s in SIDES]),
+            load_ref=0.5 * self.config.panel_mass * float(np.linalg.norm(model.opt.gravity)),
         )
         self._ids = ids
         return ids
@@ -226,18 +228,15 @@ class SupportDamage(WorldProcess):
             return np.array(state, dtype=float)
         damage = np.array(state[:2], dtype=float)
         released_at = np.array(state[2:4], dtype=float)
-        # Load of each support: its weld's force in the last forward pass.
-        nefc = data.nefc
-        equality_rows = data.efc_type[:nefc] == EQUALITY
-        efc_id = data.efc_id[:nefc]
-        load_ref = 0.5 * cfg.panel_mass * float(np.linalg.norm(model.opt.gravity))
+        # Load of each support: its weld's force in the last forward pass. MuJoCo orders the
+        # constraint rows equality first, so the welds' rows are among the first ``ne``.
+        ne = data.ne
+        efc_id = data.efc_id[:ne]
         for i in np.flatnonzero(held):
-            rows = np.flatnonzero(
-                equality_rows & ((efc_id == ids.stiff[i]) | (efc_id == ids.soft[i]))
-            )
+            rows = np.flatnonzero((efc_id == ids.stiff[i]) | (efc_id == ids.soft[i]))
             # A weld's rows: 3 translational (the force, N), then 3 rotational.
             load = float(np.linalg.norm(data.efc_force[rows[:3]]))
-            damage[i] += dt * (load / load_ref) ** 2 / self.lifetimes[i]
+            damage[i] += dt * (load / ids.load_ref) ** 2 / self.lifetimes[i]
             if damage[i] >= cfg.release_damage:
                 held[i] = False
                 released_at[i] = data.time
