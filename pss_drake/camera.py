@@ -241,6 +241,59 @@ def geom_labels(model: mujoco.MjModel, objects: Sequence[SceneObject]) -> np.nda
     return labels
 
 
+def depth_and_ids(renderer: mujoco.Renderer) -> tuple[np.ndarray, np.ndarray]:
+    """Metric depth (h, w) float32 and (object id, object type) per pixel (h, w, 2) int32
+    from one pass of ``renderer`` over its current scene.
+
+    ``mujoco.Renderer`` makes its depth and its segmentation images in two passes with the
+    same render flags (segmentation and id colours on), reading the depth buffer of one and
+    the colour buffer of the other. This renders once and reads both, with the same
+    conversions (the depth buffer's reversed-Z values to metres, in float64 then float32;
+    the id colours to geom ids, background ``(-1, -1)``), so it returns what the two calls
+    of ``enable_depth_rendering`` / ``enable_segmentation_rendering`` + ``render`` return
+    (a test holds it to that), at two thirds of their cost. It uses the renderer's OpenGL and
+    MuJoCo contexts (``mujoco~=4.0``'s ``Renderer`` attributes).
+    """
+    scene = renderer.scene
+    flags = scene.flags.copy()
+    try:
+        scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = True
+        scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = True
+        if renderer._gl_context:
+            renderer._gl_context.make_current()
+        rect, context = renderer._rect, renderer._mjr_context
+        mujoco.mjr_render(rect, scene, context)
+        h, w = renderer.height, renderer.width
+        colour = np.empty((h, w, 3), dtype=np.uint8)
+        raw = np.empty((h, w), dtype=np.float32)
+        mujoco.mjr_readPixels(colour, raw, rect, context)
+    finally:
+        np.copyto(scene.flags, flags)
+    model = renderer.model
+    extent = model.stat.extent
+    zfar = np.float32(model.vis.map.zfar * extent)
+    znear = np.float32(model.vis.map.znear * extent)
+    if scene.camera[0].orthographic:
+        metric = zfar - raw.astype(np.float64) * (zfar - znear)
+    else:
+        c_coef = -(zfar + znear) / (zfar - znear)
+        d_coef = -(np.float32(2) * zfar * znear) / (zfar - znear)
+        c_coef = np.float32(-0.5) * c_coef - np.float32(0.5)
+        d_coef = np.float32(-0.5) * d_coef
+        metric = d_coef / (raw.astype(np.float64) + c_coef)
+    depth = metric.astype(np.float32)
+    code = colour.astype(np.uint32)
+    segid = code[:, :, 0] + code[:, :, 1] * (2**8) + code[:, :, 2] * (2**16)
+    lookup = np.full((scene.ngeom + 1, 2), -1, dtype=np.int32)
+    for geom in scene.geoms[: scene.ngeom]:
+        if geom.segid != -1:
+            lookup[geom.segid + 1] = (geom.objid, geom.objtype)
+    ids = lookup[segid]
+    if renderer._gl_context:  # EGL, OSMesa and GLFW read the image bottom row first
+        depth, ids = np.flipud(depth), np.flipud(ids)
+    return np.ascontiguousarray(depth), np.ascontiguousarray(ids)
+
+
 class MujocoRgbdRenderer:
     """Renders :class:`RgbdFrame` s of a compiled model from the mounted camera.
 
@@ -362,12 +415,7 @@ class MujocoRgbdRenderer:
             image = renderer.render()
         else:
             image = np.zeros((h, w, 3), np.uint8)
-        renderer.enable_depth_rendering()
-        depth = renderer.render()
-        renderer.disable_depth_rendering()
-        renderer.enable_segmentation_rendering()
-        ids = renderer.render()
-        renderer.disable_segmentation_rendering()
+        depth, ids = depth_and_ids(renderer)
         depth = np.where(depth < self.config.far * (1.0 - 1e-4), depth, np.inf)
         is_geom = ids[:, :, 1] == _GEOM
         seg = np.where(is_geom, self._labels[np.where(is_geom, ids[:, :, 0], 0)], NO_OBJECT)

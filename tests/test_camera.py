@@ -21,6 +21,7 @@ from pss_drake.camera import (  # noqa: E402
     MujocoRgbdRenderer,
     RgbdFrame,
     back_project,
+    depth_and_ids,
     geom_labels,
     intrinsics,
     project,
@@ -352,3 +353,24 @@ def test_a_missing_opengl_context_is_a_clear_error(known, monkeypatch):
     with pytest.raises(RuntimeError, match="MUJOCO_GL=egl") as raised:
         renderer.render(known_state(model, data), time=0.0)
     assert isinstance(raised.value.__cause__, mujoco.FatalError)
+
+
+@pytest.mark.parametrize("case_id", ["ceiling_03", "stack_00"])
+def test_one_pass_depth_and_ids_equal_mujocos_two_passes(case_id):
+    """The frame's depth and segmentation come from one render; they must be exactly what
+    mujoco.Renderer's separate depth and segmentation passes give."""
+    scene, model, state = _start_state(case_id)
+    renderer = MujocoRgbdRenderer(model, scene.objects)
+    frame = renderer.render(state)
+    assert (frame.segmentation >= 0).sum() > 50  # the scene's objects are in view
+    mj = renderer._renderer
+    mj.enable_depth_rendering()
+    depth = mj.render()
+    mj.enable_segmentation_rendering()
+    ids = mj.render()
+    mj.disable_segmentation_rendering()
+    one_depth, one_ids = depth_and_ids(mj)
+    assert one_depth.dtype == depth.dtype and one_ids.dtype == ids.dtype
+    np.testing.assert_array_equal(one_depth, depth)
+    np.testing.assert_array_equal(one_ids, ids)
+    renderer.close()
