@@ -51,9 +51,12 @@ def main(args: argparse.Namespace) -> int:
         from pss_drake.systems.meshcat_visualizer import start_meshcat
 
         meshcat = start_meshcat()
-    episode = build_method_episode(
-        case, args.method, pose_index=args.pose, meshcat=meshcat, calibration=args.calibration
-    )
+    try:
+        episode = build_method_episode(
+            case, args.method, pose_index=args.pose, meshcat=meshcat, calibration=args.calibration
+        )
+    except ValueError as error:  # a calibration for a method that takes none
+        raise SystemExit(f"pss-drake episode: {error}") from None
     visualizer = episode.systems.get("visualizer")
     if visualizer is not None:
         visualizer.start_recording()

@@ -86,8 +86,8 @@ def build_method_episode(
         raise ValueError(f"unknown method {method!r}; available: {', '.join(METHODS)}")
     if calibration is not None and method not in CALIBRATED_METHODS:
         raise ValueError(
-            f"method {method!r} uses no conformal calibration; only"
-            f" {', '.join(CALIBRATED_METHODS)} take one"
+            f"method {method!r} uses no conformal calibration (these do:"
+            f" {', '.join(CALIBRATED_METHODS)})"
         )
     if isinstance(calibration, str | Path):
         calibration = calibration_file(calibration)

@@ -154,5 +154,21 @@ def test_a_calibration_reaches_the_pss_occupancy_and_no_other_method(tmp_path):
             s for s in episode.diagram.GetSystems() if isinstance(s, ConformalOccupancy)
         ]
         assert occupancy.calibration.q_hat == load_calibration(mine).part("stack").q_hat
-    with pytest.raises(ValueError, match="uses no conformal calibration"):
+    with pytest.raises(ValueError, match=r"uses no conformal calibration \(these do: pss\)"):
         build_method_episode(case, "pss_no_conformal", calibration=mine)
+
+
+def test_episode_refuses_a_calibration_for_a_method_without_one(tmp_path):
+    from pss_drake.diagrams.cli import main as cli
+
+    with pytest.raises(SystemExit, match="'backup_cbf' uses no conformal calibration"):
+        cli(
+            [
+                "episode",
+                "stack_00",
+                "--method",
+                "backup_cbf",
+                "--calibration",
+                str(_shipped_copy(tmp_path)),
+            ]
+        )
