@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
+from pss_drake.immutable import SharedOnCopy, read_only
 from pss_drake.mujoco_world import INTEGRATION, subtree_bodies
 from pss_drake.scenarios.base import SceneObject
 
@@ -131,14 +132,8 @@ def intrinsics(width: int, height: int, fovy: float) -> np.ndarray:
     return np.array([[f, 0.0, 0.5 * (width - 1)], [0.0, f, 0.5 * (height - 1)], [0.0, 0.0, 1.0]])
 
 
-def _immutable(array: np.ndarray, dtype) -> np.ndarray:
-    array = np.array(array, dtype=dtype)
-    array.setflags(write=False)
-    return array
-
-
 @dataclass(frozen=True, eq=False)
-class RgbdFrame:
+class RgbdFrame(SharedOnCopy):
     """One RGB-D frame with its segmentation, intrinsics and pose.
 
     ``time`` s (NaN before the first frame); ``rgb`` (h, w, 3) uint8; ``depth`` (h, w)
@@ -148,7 +143,7 @@ class RgbdFrame:
     docstring).
 
     The arrays are read-only, so a frame is immutable and copying it (Drake clones abstract
-    values with ``copy.deepcopy``) returns the frame itself.
+    values with ``copy.deepcopy``) returns the frame itself (:class:`SharedOnCopy`).
     """
 
     time: float
@@ -160,23 +155,17 @@ class RgbdFrame:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "time", float(self.time))
-        object.__setattr__(self, "rgb", _immutable(self.rgb, np.uint8))
-        object.__setattr__(self, "depth", _immutable(self.depth, np.float32))
-        object.__setattr__(self, "segmentation", _immutable(self.segmentation, np.int16))
-        object.__setattr__(self, "K", _immutable(self.K, float))
-        object.__setattr__(self, "X_WC", _immutable(self.X_WC, float))
+        object.__setattr__(self, "rgb", read_only(self.rgb, np.uint8))
+        object.__setattr__(self, "depth", read_only(self.depth, np.float32))
+        object.__setattr__(self, "segmentation", read_only(self.segmentation, np.int16))
+        object.__setattr__(self, "K", read_only(self.K, float))
+        object.__setattr__(self, "X_WC", read_only(self.X_WC, float))
         h, w = self.depth.shape
         if self.rgb.shape != (h, w, 3) or self.segmentation.shape != (h, w):
             raise ValueError(
                 f"RgbdFrame: rgb {self.rgb.shape}, depth {self.depth.shape} and segmentation"
                 f" {self.segmentation.shape} must be (h, w, 3), (h, w), (h, w)"
             )
-
-    def __copy__(self) -> RgbdFrame:
-        return self
-
-    def __deepcopy__(self, memo) -> RgbdFrame:
-        return self
 
     @property
     def shape(self) -> tuple[int, int]:

@@ -23,6 +23,8 @@ from typing import Any
 
 import numpy as np
 
+from pss_drake.immutable import SharedOnCopy, read_only
+
 ATTACHMENT_STATES = ("secure", "loose", "detached", "grounded", "uncertain")
 """Attachment states of an object (the paper's ceiling query)."""
 MECHANISMS = ("supported", "free_fall", "rest")
@@ -89,13 +91,14 @@ class EventPrediction:
 
 
 @dataclass(frozen=True, eq=False)
-class ObjectTrack:
+class ObjectTrack(SharedOnCopy):
     """Measured motion of one object.
 
     ``times`` (n,) s and ``centroids`` (n, 3) m: the recent samples (world frame);
     ``extent`` (3,) m: measured size; ``velocity`` (3,) m/s: least-squares fit over the
     window; ``seen``: whether the object was detected in the latest frame; ``last_seen``:
     time of the latest detection (NaN if never). A missed detection is not an absent object.
+    The arrays are read-only copies, so a track is immutable and copying it returns it.
     """
 
     object_id: str
@@ -107,18 +110,8 @@ class ObjectTrack:
     last_seen: float
 
     def __post_init__(self) -> None:
-        # Own read-only copies: a track is immutable, so the copy Drake makes of an abstract
-        # state value on every update (``copy.deepcopy``) can be the track itself.
         for name in ("times", "centroids", "extent", "velocity"):
-            array = np.array(getattr(self, name), dtype=float)
-            array.setflags(write=False)
-            object.__setattr__(self, name, array)
-
-    def __copy__(self) -> ObjectTrack:
-        return self
-
-    def __deepcopy__(self, memo) -> ObjectTrack:
-        return self
+            object.__setattr__(self, name, read_only(getattr(self, name), float))
 
     @property
     def centroid(self) -> np.ndarray:
@@ -127,7 +120,7 @@ class ObjectTrack:
 
 
 @dataclass(frozen=True, eq=False)
-class Tracks:
+class Tracks(SharedOnCopy):
     """All objects' tracks at time ``t`` (s)."""
 
     t: float
@@ -135,12 +128,6 @@ class Tracks:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tracks", tuple(self.tracks))
-
-    def __copy__(self) -> Tracks:
-        return self
-
-    def __deepcopy__(self, memo) -> Tracks:
-        return self
 
     def get(self, object_id: str) -> ObjectTrack:
         for track in self.tracks:

@@ -29,6 +29,7 @@ from pss_drake.cbf import (
     occupancy_grid,
 )
 from pss_drake.dynamics import BackupFlow, DoubleIntegratorBrakeFlow, pi_b
+from pss_drake.immutable import SharedOnCopy, read_only
 from pss_drake.obstacles import (
     NO_OBSTACLES,
     StaticObstacles,
@@ -87,7 +88,7 @@ _RESULT_ARRAYS = (
 
 
 @dataclass(frozen=True, eq=False)
-class FilterResult:
+class FilterResult(SharedOnCopy):
     """One filter tick.
 
     - ``u``: (2,) filtered acceleration [m/s²]; ``status``: :class:`FilterStatus`.
@@ -104,6 +105,8 @@ class FilterResult:
       rollout, for drawing.
     - ``qp_iterations``: solver iterations (0 when no solve was needed); ``qp_refined``: the
       answer came from the exact polish of OSQP's iterate.
+
+    The arrays are read-only copies, so a result is immutable and copying it returns it.
     """
 
     u: np.ndarray
@@ -126,18 +129,8 @@ class FilterResult:
     qp_refined: bool = False
 
     def __post_init__(self) -> None:
-        # Own read-only copies: the result is then immutable, and the copy Drake makes of an
-        # abstract state value on every update (``copy.deepcopy``) can be the result itself.
         for name in _RESULT_ARRAYS:
-            array = np.array(getattr(self, name))
-            array.setflags(write=False)
-            object.__setattr__(self, name, array)
-
-    def __copy__(self) -> FilterResult:
-        return self
-
-    def __deepcopy__(self, memo) -> FilterResult:
-        return self
+            object.__setattr__(self, name, read_only(getattr(self, name)))
 
     @property
     def ok(self) -> bool:
