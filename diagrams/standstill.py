@@ -48,7 +48,7 @@ def standstill(trace, *, after: float = 0.0, speed_below: float = STILL_SPEED) -
     held = Counter()
     for i in np.flatnonzero(still):
         held[_holder(trace, i)] += float(dt[i])
-    return dict(sorted(held.items(), key=lambda item: -item[1]))
+    return dict(held.most_common())
 
 
 def _holder(trace, i: int) -> str:
@@ -83,7 +83,7 @@ def main(args: argparse.Namespace) -> int:
         held = standstill(pd.read_parquet(path), after=args.after, speed_below=args.speed_below)
         per_trace[path.stem] = held
         total.update(held)
-    total = dict(sorted(total.items(), key=lambda item: -item[1]))
+    total = dict(total.most_common())
     if args.json:
         print(json.dumps({"traces": per_trace, "total": total}, indent=1))
         return 0
