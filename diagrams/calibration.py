@@ -63,24 +63,19 @@ from .pss import pss_perception
 
 BLOCK = 30
 """Trajectories per seed: ten cases of each of the three scenarios."""
-TRAJECTORY_FORMAT = 9
+TRAJECTORY_FORMAT = 10
 """Layout of a saved trajectory: 2 adds the event class of every answer, 3 the class
 ``unseen`` (an answer for an object not measured yet), 5 the class ``doubtful``, 6 the class
 ``grounded``, 7 the class ``lost``, 8 the class ``away``
 (:func:`~pss_drake.conformal.answer_class`); 9 the world model's landing rule
 (:attr:`~pss_drake.predictors.world_model.RolloutConfig.landing`: the same layout, other
-answers). Format 4 also had a class ``stale`` (a still answer of an object last measured
-more than 0.5 s before), a part of ``still``: such a file is read as format 5, its stale
-answers as still (:data:`STALE_IN_FORMAT_4`). A ceiling trajectory of format 4 to 8 is read
-as format 9: only displacement forecasts (stack and dominoes) can be grounded, lost or away,
-or land, so its classes and answers are the same (:data:`CEILING_FORMATS`); a route-scene
-one is refused."""
-CEILING_FORMATS = (4, 5, 6, 7, 8)
-"""Earlier layouts still read for ceiling trajectories."""
-FORMAT_WITH_STALE = 4
-"""The earlier layout still read: its class ``stale`` is read as still."""
-STALE_IN_FORMAT_4 = 4
-"""The class index of ``stale`` in a format-4 trajectory."""
+answers); 10 a still mechanism answer of an object whose velocity its track does not measure
+is doubtful (the ceiling's panel glimpsed after a fall it was last seen in). Only the
+ceiling answers with mechanisms, so a stack or dominoes trajectory of format 9 is read as
+format 10 (:data:`ROUTE_FORMATS`: the same classes and answers); an earlier ceiling one is
+refused (some of its still answers are now doubtful)."""
+ROUTE_FORMATS = (9,)
+"""Earlier layouts still read for stack and dominoes trajectories."""
 CASES_PER_SCENARIO = 10
 MIN_SUPPORT = 0
 """By default only a sigma row without any training entry takes its event class's sigma: the
@@ -213,14 +208,14 @@ def save_trajectory(
 
 
 def load_trajectory(path: Path) -> tuple[np.ndarray | None, np.ndarray | None, dict]:
-    """``(errors, classes, meta)`` of a saved trajectory (arrays None for a failed one); a
-    format-4 file's stale answers are still (:data:`TRAJECTORY_FORMAT`). Raises
-    ``ValueError`` for a file of another format (older ones lack event classes, or some of
-    them), or a stack or dominoes file older than format 9."""
+    """``(errors, classes, meta)`` of a saved trajectory (arrays None for a failed one).
+    Raises ``ValueError`` for a file of another format (older ones lack event classes, or
+    some of them, :data:`TRAJECTORY_FORMAT`), other than a stack or dominoes file of
+    :data:`ROUTE_FORMATS`."""
     with np.load(path) as f:
         meta = json.loads(str(f["meta"]))
         readable = meta.get("format") == TRAJECTORY_FORMAT or (
-            meta.get("scenario") == "ceiling" and meta.get("format") in CEILING_FORMATS
+            meta.get("scenario") != "ceiling" and meta.get("format") in ROUTE_FORMATS
         )
         if not readable:
             raise ValueError(
@@ -230,10 +225,7 @@ def load_trajectory(path: Path) -> tuple[np.ndarray | None, np.ndarray | None, d
             )
         if meta.get("error"):
             return None, None, meta
-        classes = np.asarray(f["classes"])
-        if meta["format"] == FORMAT_WITH_STALE:
-            classes = np.where(classes == STALE_IN_FORMAT_4, 0, classes)
-        return np.asarray(f["errors"], dtype=float), classes, meta
+        return np.asarray(f["errors"], dtype=float), np.asarray(f["classes"]), meta
 
 
 def _run_and_save(directory: str, indices: list[int], seed0: int) -> list[dict]:

@@ -116,6 +116,10 @@ LOST_SPEED = 0.1
 """... moving: tracked at least this fast [m/s] (the world model's rest speed)."""
 CONFIDENT_STATES = ("secure", "grounded")
 """Attachment states of a "still" answer that is sure of it (others make it doubtful)."""
+MEASURED_WINDOW = 0.5
+"""A mechanism answer's object has a measured velocity when its track holds two samples or
+more within this of its latest one by ``t_k`` [s] (the tracker's velocity window,
+:attr:`~pss_drake.tracking.TrackerConfig.velocity_window`)."""
 CLASS_SEPARATOR = "@"
 QUANTILES = ("joint", "part")
 """One q_hat of all the parts' scores, or one per part (:class:`CalibrationSet`)."""
@@ -431,7 +435,14 @@ def answer_class(
     The grounded row keeps fallen slabs and blocks, which only tracking error can move,
     apart from standing ones, which a strike the rollouts missed topples by a metre: in one
     still row, every slab lying across the route got the standing slabs' 0.8-1.1 m radius.
-    The ceiling's fallen panel (a ``rest`` answer, no displacement forecast) stays still.
+    The ceiling's fallen panel (a ``rest`` answer, no displacement forecast) stays still
+    when it was seen coming to rest; a still *mechanism* answer (rest, or supported with no
+    release) of an object whose velocity the track does not measure (fewer than two samples
+    within :data:`MEASURED_WINDOW` of its latest one) is doubtful: the panel last seen whole
+    mid-fall, then only in a sliver from beside it, is answered lying where the fall was
+    last seen, while it landed and slid 0.20-0.27 m on (7 of the 394 ceiling trajectories
+    of one calibration run, among them the training trajectory that set the panel's still
+    row to 0.21 m, four times the error of a panel seen lying there).
 
     A standing stack whose ball passes it answers still, a stack the ball strikes (in the
     rollout) doubtful. (A class for still answers of objects out of view was tried: with 30
@@ -456,9 +467,20 @@ def answer_class(
         if other.object_id != object_id
     ):
         return "doubtful"
+    if event.mechanism != DISPLACEMENT and not _velocity_measured(track, latest):
+        return "doubtful"
     if event.mechanism == DISPLACEMENT and event.attachment_state == "grounded":
         return "grounded"
     return "still"
+
+
+def _velocity_measured(track, latest: int) -> bool:
+    """Whether ``track`` holds another sample within :data:`MEASURED_WINDOW` before its
+    sample ``latest`` (the latest by ``t_k``), so that its velocity is measured."""
+    if latest < 1:
+        return False
+    times = np.asarray(track.times, dtype=float)
+    return bool(times[latest] - times[latest - 1] <= MEASURED_WINDOW + 1e-9)
 
 
 def _lost(track, t_k: float) -> bool:

@@ -273,31 +273,31 @@ def test_calibrate_command_end_to_end(tmp_path, capsys):
         "--sigma index --min-support 0 --quantile joint --no-class-split"
         in paper.settings["command"]
     )
-    # Format 4 had a class "stale" (index 4), a part of still: a ceiling file of it is read,
-    # its stale answers as still (the ceiling has no grounded class to confuse it with).
-    path = trajectory_path(args.dir, 0)
-    with np.load(path) as f:
-        errors, meta = f["errors"], {**json.loads(str(f["meta"])), "format": 4}
-        classes = np.asarray(f["classes"]).copy()
-    classes[0, :2] = 4
-    np.savez_compressed(path, errors=errors, classes=classes, meta=json.dumps(meta))
-    _, read, _ = load_trajectory(path)
-    np.testing.assert_array_equal(read[0, :2], 0)
-    np.testing.assert_array_equal(read[:, 2:], classes[:, 2:])
-    # A ceiling file of format 6 is read as it is (its answers cannot be lost) ...
-    with np.load(path) as f:
-        meta = {**json.loads(str(f["meta"])), "format": 6}
-        np.savez_compressed(path, errors=f["errors"], classes=read, meta=json.dumps(meta))
-    np.testing.assert_array_equal(load_trajectory(path)[1], read)
-    # ... but a stack or dominoes file of an earlier format is refused: some of its answers
-    # would now be lost, away, or where a falling box lands.
+    # A stack or dominoes file of format 9 is read as it is (only the ceiling answers with
+    # mechanisms, whose still answers format 10 may make doubtful) ...
     route = trajectory_path(args.dir, 1)
     with np.load(route) as f:
-        meta = {**json.loads(str(f["meta"])), "format": 8}
+        meta = {**json.loads(str(f["meta"])), "format": 9}
         assert meta["scenario"] != "ceiling"
+        classes = np.asarray(f["classes"])
+        np.savez_compressed(route, errors=f["errors"], classes=classes, meta=json.dumps(meta))
+    np.testing.assert_array_equal(load_trajectory(route)[1], classes)
+    # ... but one of an earlier format is refused (some of its answers would now be lost,
+    # away, or where a falling box lands), and so is a ceiling file of format 9.
+    with np.load(route) as f:
+        meta = {**json.loads(str(f["meta"])), "format": 8}
         np.savez_compressed(route, errors=f["errors"], classes=f["classes"], meta=json.dumps(meta))
     with pytest.raises(ValueError, match="format 8"):
         load_trajectory(route)
+    ceiling = trajectory_path(args.dir, 0)
+    with np.load(ceiling) as f:
+        meta = {**json.loads(str(f["meta"])), "format": 9}
+        assert meta["scenario"] == "ceiling"
+        np.savez_compressed(
+            ceiling, errors=f["errors"], classes=f["classes"], meta=json.dumps(meta)
+        )
+    with pytest.raises(ValueError, match="format 9"):
+        load_trajectory(ceiling)
     # A trajectory file of the earlier format (no event classes) is refused, not misread.
     old = trajectory_path(args.dir, 2)
     with np.load(old) as f:

@@ -17,6 +17,7 @@ from pss_drake.conformal import (
     EVENT_CLASSES,
     LOST_AGE,
     LOST_SPEED,
+    MEASURED_WINDOW,
     PARKED_CENTER,
     ROUTE_INDEX,
     SIGMA_FLOOR,
@@ -688,13 +689,38 @@ def test_a_still_answer_is_doubtful_when_what_it_was_made_from_says_so():
     assert panel.times.size >= 2
     glimpsed = Tracks(T_K, (_seen_once(panel), TRACKS.get("ball")))
     assert answer_class(answer("secure"), glimpsed, "ball") == "doubtful"
-    # An answer's own object seen once is still (a single fixture seen again after a gap:
-    # its rules need no velocity to tell it lies on the floor).
+    # A displacement forecast of an object seen once is still when nothing else says
+    # otherwise (the world model's rollouts account for it: its own state says uncertain).
     alone = Tracks(T_K, (_seen_once(TRACKS.get("ball")),))
     single = EventPrediction(T_K, (ObjectEvent("ball", "secure", "displacement", None, rest),))
     assert answer_class(single, alone, "ball") == "still"
     # A moving answer stays moving whatever the tracks say.
     assert answer_class(PREDICTION, blind, "ball") == "moving"
+
+
+def test_a_still_mechanism_answer_of_an_object_whose_velocity_is_not_measured_is_doubtful():
+    """The ceiling's panel last seen whole mid-fall, then glimpsed once lying on the floor,
+    is answered at rest where the fall was last seen: that is not a measured rest."""
+    fallen = EventPrediction(T_K, (ObjectEvent("panel", "grounded", "rest", None, None),))
+    hanging = EventPrediction(T_K, (ObjectEvent("panel", "secure", "supported", None),))
+    panel = TRACKS.get("panel")  # two samples 0.05 s apart
+    for answer in (fallen, hanging):
+        assert answer_class(answer, Tracks(T_K, (panel,)), "panel") == "still"
+        # One sample: no velocity measured.
+        assert answer_class(answer, Tracks(T_K, (_seen_once(panel),)), "panel") == "doubtful"
+    # Two samples further apart than MEASURED_WINDOW: the latest is a glimpse after a gap.
+    gap = dataclasses.replace(panel, times=np.array([T_K - MEASURED_WINDOW - 0.05, T_K]))
+    assert answer_class(fallen, Tracks(T_K, (gap,)), "panel") == "doubtful"
+    near = dataclasses.replace(panel, times=np.array([T_K - MEASURED_WINDOW + 0.05, T_K]))
+    assert answer_class(fallen, Tracks(T_K, (near,)), "panel") == "still"
+    # The samples that count are those by t_k: one taken later is not what the answer saw.
+    later = dataclasses.replace(panel, times=np.array([T_K, T_K + 0.05]), last_seen=T_K + 0.05)
+    assert answer_class(fallen, Tracks(T_K, (later,)), "panel") == "doubtful"
+    # A moving mechanism answer stays moving.
+    assert (
+        answer_class(PREDICTION, Tracks(T_K, (_seen_once(panel), TRACKS.get("ball"))), "panel")
+        == "moving"
+    )
 
 
 def _aged(track, age):
