@@ -23,7 +23,9 @@ from pss_drake.conformal import (
 )
 
 from .calibration import (
+    DATA_POLICY,
     MIN_SUPPORT,
+    POLICIES,
     calibration_from_runs,
     coverage_of_held_out,
     generate,
@@ -123,6 +125,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="also name the trajectories that set each scenario's N largest sigma rows and"
         " its N largest calibration scores (needs the calibration's trajectories in --dir)",
     )
+    parser.add_argument(
+        "--policy",
+        choices=POLICIES,
+        default=DATA_POLICY,
+        help=f"the closed loop of the trajectories: {DATA_POLICY} (the data policy, default),"
+        " or pss running with --calibration FILE, for --coverage of FILE where it is used"
+        " (use a --dir of its own)",
+    )
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
 
 
@@ -175,12 +185,32 @@ def main(args: argparse.Namespace) -> int:
         raise SystemExit("pss-drake calibrate: --resplits K needs --coverage and K >= 0")
     if args.explain < 0:
         raise SystemExit("pss-drake calibrate: --explain N needs N >= 0")
+    policy = args.policy
+    if policy != DATA_POLICY and not (
+        args.calibration is not None and args.coverage and not args.resplits and not args.explain
+    ):
+        raise SystemExit(
+            f"pss-drake calibrate: --policy {policy} runs held-out trajectories with a"
+            " calibration in the loop: it needs --calibration FILE and --coverage, and takes"
+            " neither --resplits (the calibration's own scores come from the data policy) nor"
+            " --explain"
+        )
     n_fit = args.n_train + args.n_cal
     test = range(n_fit, n_fit + args.n_test)
     indices = list(range(0 if args.calibration is None else n_fit, n_fit))
     if args.coverage:
         indices += list(test)
-    generate(args.dir, indices, seed0=args.seed, workers=args.workers)
+    try:
+        generate(
+            args.dir,
+            indices,
+            seed0=args.seed,
+            workers=args.workers,
+            policy=policy,
+            calibration=args.calibration if policy != DATA_POLICY else None,
+        )
+    except ValueError as error:
+        raise SystemExit(f"pss-drake calibrate: {error}") from None
     if args.calibration is not None:
         calibration = load_calibration(args.calibration)
         out = args.calibration
@@ -199,6 +229,7 @@ def main(args: argparse.Namespace) -> int:
         out = save_calibration(args.out or args.dir / "calibration.json", calibration)
     figures = {
         "calibration": str(out),
+        "policy": policy,
         "q_hat": calibration.q_hat,
         "quantile": calibration.quantile,
         "q_hat_per_part": calibration.q_hats,
@@ -261,6 +292,8 @@ def main(args: argparse.Namespace) -> int:
         )
     print(f"  invalid answers {figures['invalid_answers']} of {figures['answers']}")
     if args.coverage:
+        if policy != DATA_POLICY:
+            print(f"held-out trajectories run with {policy} and this calibration in the loop")
         for k, c in figures["coverage"].items():
             lo, hi = c["interval"]
             print(

@@ -59,10 +59,17 @@ from pss_drake.scenarios.base import N_POSES, CaseSpec, placed_inventory
 from pss_drake.scenarios.registry import SCENARIOS
 
 from .episode import build_episode, run_episode
-from .pss import pss_perception
+from .methods import calibration_file, calibration_label
+from .pss import pss_filter_config, pss_perception
 
 BLOCK = 30
 """Trajectories per seed: ten cases of each of the three scenarios."""
+DATA_POLICY = "pss_no_conformal"
+"""The closed loop of the trajectories sigma, the scores and held-out coverage come from."""
+POLICIES = (DATA_POLICY, "pss")
+"""Closed loops a trajectory can be run with: the data policy, or the deployed method ``pss``
+with the calibration under test in the loop, for held-out coverage where it is used (its
+disks make the robot stop where the data policy walks on, so it sees other things)."""
 TRAJECTORY_FORMAT = 10
 """Layout of a saved trajectory: 2 adds the event class of every answer, 3 the class
 ``unseen`` (an answer for an object not measured yet), 5 the class ``doubtful``, 6 the class
@@ -92,6 +99,15 @@ class TrajectorySpec:
 
     index: int
     seed0: int = CALIBRATION_SEED
+    policy: str = DATA_POLICY
+    calibration: str | None = None
+    """The calibration file ``pss`` runs with (the ``pss`` policy only)."""
+
+    def __post_init__(self) -> None:
+        if self.policy not in POLICIES:
+            raise ValueError(f"unknown policy {self.policy!r}; choose from {POLICIES}")
+        if (self.policy == "pss") != (self.calibration is not None):
+            raise ValueError("the pss policy runs with a calibration file, the data policy without")
 
     @property
     def seed(self) -> int:
@@ -125,7 +141,9 @@ def trajectory_case(spec: TrajectorySpec) -> CaseSpec:
 
 def run_trajectory(spec: TrajectorySpec) -> tuple[np.ndarray, np.ndarray, dict]:
     """Run one calibration trajectory: its error entries (``trajectory_errors``), the event
-    class of each answer (``trajectory_classes``) and metadata."""
+    class of each answer (``trajectory_classes``) and metadata. The ``pss`` policy runs the
+    method as the benchmark does (its calibration's margin and the PSS filter's held rows);
+    the answers and errors are recorded the same way."""
     case = trajectory_case(spec)
     recorder: dict = {}
 
@@ -133,7 +151,13 @@ def run_trajectory(spec: TrajectorySpec) -> tuple[np.ndarray, np.ndarray, dict]:
         recorder["predictor"] = RecordingPredictor(WorldModelPredictor())
         return recorder["predictor"]
 
-    chain = pss_perception(make_predictor)
+    if spec.policy == "pss":
+        part = calibration_file(spec.calibration).part(case.scenario)
+        chain = pss_perception(make_predictor, calibration=part)
+        filter_config = pss_filter_config(case)
+    else:
+        chain = pss_perception(make_predictor)
+        filter_config = None  # the paper's Backup CBF
 
     def perception(ctx):
         occupancy = chain(ctx)
@@ -144,7 +168,11 @@ def run_trajectory(spec: TrajectorySpec) -> tuple[np.ndarray, np.ndarray, dict]:
         return occupancy
 
     episode = build_episode(
-        case, "pss_no_conformal", pose_index=spec.pose_index, perception=perception
+        case,
+        spec.policy,
+        pose_index=spec.pose_index,
+        perception=perception,
+        filter_config=filter_config,
     )
     logged = {}
 
@@ -180,12 +208,25 @@ def run_trajectory(spec: TrajectorySpec) -> tuple[np.ndarray, np.ndarray, dict]:
         "case_id": case.case_id,
         "hazardous": case.hazardous,
         "pose_index": spec.pose_index,
+        **_policy_meta(spec),
         "episode": {k: row[k] for k in ("safe", "goal_reached", "wall_time", "sim_time")},
         "latencies": [r.latency for r in predictor.records],
         "invalid": sum(not r.prediction.valid for r in predictor.records),
         "error": None,
     }
     return errors, classes, meta
+
+
+def _policy_meta(spec: TrajectorySpec) -> dict:
+    """What a trajectory file records of its closed loop."""
+    label = calibration_label(spec.calibration) if spec.calibration is not None else None
+    return {"policy": spec.policy, "calibration": label}
+
+
+def _closed_loop(meta: dict) -> tuple[str, str | None]:
+    """``(policy, calibration label)`` a trajectory was run with (files without them: the
+    data policy)."""
+    return meta.get("policy", DATA_POLICY), meta.get("calibration")
 
 
 def trajectory_path(directory: Path, index: int) -> Path:
@@ -228,10 +269,16 @@ def load_trajectory(path: Path) -> tuple[np.ndarray | None, np.ndarray | None, d
         return np.asarray(f["errors"], dtype=float), np.asarray(f["classes"]), meta
 
 
-def _run_and_save(directory: str, indices: list[int], seed0: int) -> list[dict]:
+def _run_and_save(
+    directory: str,
+    indices: list[int],
+    seed0: int,
+    policy: str = DATA_POLICY,
+    calibration: str | None = None,
+) -> list[dict]:
     metas = []
     for index in indices:
-        spec = TrajectorySpec(index, seed0)
+        spec = TrajectorySpec(index, seed0, policy, calibration)
         try:
             errors, classes, meta = run_trajectory(spec)
         except Exception as error:  # noqa: BLE001 - a failed trajectory is recorded, not dropped
@@ -240,6 +287,7 @@ def _run_and_save(directory: str, indices: list[int], seed0: int) -> list[dict]:
                 "index": index,
                 "seed": spec.seed,
                 "scenario": spec.scenario,
+                **_policy_meta(spec),
                 "error": "".join(traceback.format_exception(error))[-4000:],
             }
         save_trajectory(Path(directory), errors, meta, classes)
@@ -248,11 +296,23 @@ def _run_and_save(directory: str, indices: list[int], seed0: int) -> list[dict]:
 
 
 def generate(
-    directory: Path, indices: Iterable[int], *, seed0: int = CALIBRATION_SEED, workers: int = 2
+    directory: Path,
+    indices: Iterable[int],
+    *,
+    seed0: int = CALIBRATION_SEED,
+    workers: int = 2,
+    policy: str = DATA_POLICY,
+    calibration: Path | str | None = None,
 ) -> list[dict]:
-    """Run the trajectories of ``indices`` that ``directory`` does not hold yet."""
+    """Run the trajectories of ``indices`` that ``directory`` does not hold yet, with
+    ``policy`` (:data:`POLICIES`; ``pss`` with the ``calibration`` file). Raises
+    ``ValueError`` before running any if one it holds was run with another closed loop."""
     from tqdm import tqdm
 
+    calibration = None if calibration is None else str(calibration)
+    TrajectorySpec(0, seed0, policy, calibration)  # refuses a bad policy now
+    indices = list(indices)
+    check_closed_loop(directory, indices, policy, calibration)
     pending = [i for i in indices if not trajectory_path(directory, i).exists()]
     # The trajectories of one (seed, scenario) run in one task: their cases are made once.
     groups: dict[tuple[int, int], list[int]] = {}
@@ -262,7 +322,7 @@ def generate(
     progress = tqdm(total=len(pending), desc="calibration trajectories")
     if workers <= 1:
         for group in groups.values():
-            metas.extend(_run_and_save(str(directory), group, seed0))
+            metas.extend(_run_and_save(str(directory), group, seed0, policy, calibration))
             progress.update(len(group))
         progress.close()
         return metas
@@ -271,12 +331,43 @@ def generate(
     with ProcessPoolExecutor(
         max_workers=workers, mp_context=get_context("spawn"), max_tasks_per_child=1
     ) as pool:
-        futures = {pool.submit(_run_and_save, str(directory), g, seed0): g for g in groups.values()}
+        futures = {
+            pool.submit(_run_and_save, str(directory), g, seed0, policy, calibration): g
+            for g in groups.values()
+        }
         for future in as_completed(futures):
             metas.extend(future.result())
             progress.update(len(futures[future]))
     progress.close()
     return metas
+
+
+def check_closed_loop(
+    directory: Path, indices: Iterable[int], policy: str, calibration: Path | str | None = None
+) -> None:
+    """Raise ``ValueError`` if a trajectory of ``indices`` that ``directory`` holds was run
+    with another policy, or (``pss``) with another calibration than the file ``calibration``
+    now is."""
+    want = (policy, None if calibration is None else calibration_label(calibration))
+    for i in indices:
+        path = trajectory_path(directory, i)
+        if not path.exists():
+            continue
+        got = _closed_loop(load_trajectory(path)[2])
+        # The same file under another path is the same calibration: compare the hashes.
+        if (got[0], _digest(got[1])) != (want[0], _digest(want[1])):
+            raise ValueError(
+                f"{path} was run with policy {got[0]}"
+                + (f" and calibration {got[1]}" if got[1] else "")
+                + f", not {want[0]}"
+                + (f" and calibration {want[1]}" if want[1] else "")
+                + "; use another --dir for each closed loop"
+            )
+
+
+def _digest(label: str | None) -> str | None:
+    """The sha256 prefix of a :func:`~pss_drake.diagrams.methods.calibration_label`."""
+    return None if label is None else label.rsplit("@", 1)[-1]
 
 
 def _gather(directory: Path, indices: Iterable[int], class_split: bool = True):
@@ -329,14 +420,16 @@ def calibration_from_runs(
     joint q_hat, or one per scenario (:class:`~pss_drake.conformal.CalibrationSet`).
     ``min_support`` (:data:`MIN_SUPPORT`): a row fewer training trajectories than that have an
     entry of also takes its class's sigma where larger (see
-    :func:`~pss_drake.conformal.sigma_table`)."""
+    :func:`~pss_drake.conformal.sigma_table`). Raises ``ValueError`` for a trajectory run
+    with another closed loop than the data policy (:func:`check_closed_loop`)."""
+    check_closed_loop(directory, range(n_train + n_cal), DATA_POLICY)
     train, train_meta = _gather(directory, range(n_train), class_split)
     cal, cal_meta = _gather(directory, range(n_train, n_train + n_cal), class_split)
     index_sets = {s: scenario_index_set(s, class_split=class_split) for s in SCENARIOS}
     failed = sum(m.get("error") is not None for m in (*train_meta, *cal_meta))
     settings = {
         "predictor": "world_model",
-        "data_policy": "pss_no_conformal",
+        "data_policy": DATA_POLICY,
         "first_seed": seed0,
         "n_train": n_train,
         "n_cal": n_cal,

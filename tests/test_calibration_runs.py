@@ -19,7 +19,7 @@ from pss_drake.calibration_runs import (
     trajectory_classes,
     trajectory_errors,
 )
-from pss_drake.conformal import EVENT_CLASSES, IndexSet, load_calibration
+from pss_drake.conformal import EVENT_CLASSES, IndexSet, load_calibration, save_calibration
 from pss_drake.events import EventPrediction, ObjectEvent, ObjectTrack, Tracks
 from pss_drake.mujoco_world import INTEGRATION
 from pss_drake.predictors.world_model import PRIOR_SEEDS
@@ -221,6 +221,7 @@ def test_calibrate_command_end_to_end(tmp_path, capsys):
         resplits=0,
         explain=0,
         json=True,
+        policy="pss_no_conformal",
     )
     assert calibrate_cli.main(args) == 0
     figures = json.loads(capsys.readouterr().out)
@@ -427,3 +428,58 @@ def test_explain_names_the_trajectories_behind_sigma_rows_and_the_largest_scores
     missing = ["--dir", str(tmp_path / "none"), "--calibration", str(calibration_file)]
     with pytest.raises(SystemExit, match="missing"):
         calibrate_cli.main(parser.parse_args([*missing, "--explain", "2"]))
+
+
+def test_coverage_in_the_closed_loop_that_uses_the_calibration(tmp_path, capsys):
+    """``--policy pss``: held-out trajectories run by the method itself, with the calibration
+    under test in the loop, in a folder of their own; mixing closed loops is refused."""
+    from pss_drake.diagrams import calibrate_cli
+    from pss_drake.diagrams.calibration import (
+        calibration_from_runs,
+        load_trajectory,
+        save_trajectory,
+        trajectory_path,
+    )
+    from pss_drake.diagrams.methods import calibration_label
+
+    data = tmp_path / "data"
+    rng = np.random.default_rng(5)
+    for i in range(90):
+        scenario = ("ceiling", "stack", "dominoes")[i % 3]
+        shape = scenario_index_set(scenario).shape
+        meta = {"index": i, "scenario": scenario, "latencies": [0.01], "invalid": 0}
+        classes = np.zeros(shape[:2], dtype=np.int8)
+        save_trajectory(data, rng.gamma(2.0, 0.2, size=shape), meta, classes)
+    cal_file = save_calibration(
+        tmp_path / "cal.json", calibration_from_runs(data, n_train=30, n_cal=60)
+    )
+    parser = argparse.ArgumentParser()
+    calibrate_cli.add_arguments(parser)
+    split = ["--n-train", "3", "--n-cal", "0", "--n-test", "1"]  # held out: 3, a ceiling case
+    pss = ["--policy", "pss", "--calibration", str(cal_file), "--coverage", *split]
+    # It needs the calibration and --coverage, and no re-splits.
+    for argv in (pss[:2] + pss[4:], pss[:4] + split, [*pss, "--resplits", "5"]):
+        with pytest.raises(SystemExit, match="--calibration FILE and --coverage"):
+            calibrate_cli.main(parser.parse_args(["--dir", str(tmp_path / "x"), *argv]))
+    # A folder of the data policy's trajectories is not reused for it ...
+    with pytest.raises(SystemExit, match="policy pss_no_conformal, not pss"):
+        calibrate_cli.main(parser.parse_args(["--dir", str(data), *pss]))
+    runs = tmp_path / "pss"
+    assert calibrate_cli.main(parser.parse_args(["--dir", str(runs), *pss, "--json"])) == 0
+    figures = json.loads(capsys.readouterr().out)
+    assert figures["policy"] == "pss" and figures["coverage"]["overall"]["n"] == 1
+    errors, classes, meta = load_trajectory(trajectory_path(runs, 3))
+    assert meta["scenario"] == "ceiling" and meta["policy"] == "pss"
+    assert meta["calibration"] == calibration_label(cal_file)
+    assert (
+        errors.shape == scenario_index_set("ceiling").shape and meta["episode"]["sim_time"] >= 20.0
+    )
+    # ... nor is its folder for the data policy's sigma and scores ...
+    with pytest.raises(ValueError, match="policy pss"):
+        calibration_from_runs(runs, n_train=3, n_cal=1)
+    # ... or for another calibration (the file changed since).
+    raw = json.loads(cal_file.read_text())
+    raw["created"]["utc"] = "another run"
+    cal_file.write_text(json.dumps(raw))
+    with pytest.raises(SystemExit, match="calibration"):
+        calibrate_cli.main(parser.parse_args(["--dir", str(runs), *pss]))
