@@ -5,7 +5,10 @@ A calibration trajectory (see :mod:`pss_drake.calibration_runs`) is an episode o
 predictions the calibrated method makes; filtered by the paper's Backup CBF, without the PSS
 methods' held rows, :func:`~pss_drake.diagrams.pss.pss_filter_config`) on a case drawn
 with a fresh seed, run over the whole horizon (it does not stop at the goal), with the
-backend's answers recorded and the plant state logged every 0.1 s.
+backend's answers recorded and the plant state logged every 0.1 s. Held-out trajectories
+can also be run by ``pss`` itself with a calibration in the loop (:data:`POLICIES`), to
+measure coverage where the calibration is used; each file records its closed loop, and a
+folder is never mixed (:func:`check_closed_loop`).
 
 Trajectory ``i`` is a fixed function of ``i`` and the first seed: block ``b = i // 30`` uses
 seed ``seed + b``; inside the block the ten cases of each scenario interleave
