@@ -12,6 +12,7 @@ import numpy as np
 
 from pss_drake.calibration_runs import CALIBRATION_SEED
 from pss_drake.conformal import (
+    CLASS_RULES,
     DELTA,
     EVENT_CLASSES,
     N_CAL,
@@ -31,6 +32,7 @@ from .calibration import (
     generate,
     held_out_scores,
     load_trajectory,
+    reclassify,
     resplit_coverage,
     trajectory_path,
 )
@@ -133,6 +135,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         " or pss running with --calibration FILE, for --coverage of FILE where it is used"
         " (use a --dir of its own)",
     )
+    parser.add_argument(
+        "--reclassify",
+        action="store_true",
+        help="first file the saved answers of every trajectory in --dir anew by this code's"
+        " class rules (after a change of them; no episode is rerun)",
+    )
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
 
 
@@ -201,6 +209,9 @@ def main(args: argparse.Namespace) -> int:
     if args.coverage:
         indices += list(test)
     try:
+        if args.reclassify:
+            n = reclassify(args.dir)
+            print(f"reclassified {n} trajectories of {args.dir} by class rules {CLASS_RULES}")
         generate(
             args.dir,
             indices,

@@ -18,7 +18,9 @@ benign). The first ``n_train`` trajectories give sigma, the next ``n_cal`` the s
 q_hat, the rest are held out for coverage: the split is by whole trajectory.
 
 Each trajectory is saved as ``DIR/trajectories/NNNNN.npz`` (errors, the event class of each
-answer and a JSON metadata string); a rerun reuses them. A trajectory whose episode raised is
+answer, a JSON metadata string, and the answers with the tracks they were made from, so the
+classes can be filed anew when the class rules change: :func:`reclassify`); a rerun reuses
+them. A trajectory whose episode raised is
 saved with its traceback and scores +inf (it is never silently dropped).
 """
 
@@ -40,6 +42,8 @@ from pss_drake.calibration_runs import (
     CALIBRATION_SEED,
     TRUTH_PERIOD,
     RecordingPredictor,
+    answers_from_json,
+    answers_to_json,
     object_truth,
     scenario_index_set,
     trajectory_classes,
@@ -47,6 +51,7 @@ from pss_drake.calibration_runs import (
     workspace,
 )
 from pss_drake.conformal import (
+    CLASS_RULES,
     DELTA,
     CalibrationSet,
     calibrate_set,
@@ -73,19 +78,17 @@ POLICIES = (DATA_POLICY, "pss")
 """Closed loops a trajectory can be run with: the data policy, or the deployed method ``pss``
 with the calibration under test in the loop, for held-out coverage where it is used (its
 disks make the robot stop where the data policy walks on, so it sees other things)."""
-TRAJECTORY_FORMAT = 10
+TRAJECTORY_FORMAT = 11
 """Layout of a saved trajectory: 2 adds the event class of every answer, 3 the class
 ``unseen`` (an answer for an object not measured yet), 5 the class ``doubtful``, 6 the class
 ``grounded``, 7 the class ``lost``, 8 the class ``away``
 (:func:`~pss_drake.conformal.answer_class`); 9 the world model's landing rule
 (:attr:`~pss_drake.predictors.world_model.RolloutConfig.landing`: the same layout, other
 answers); 10 a still mechanism answer of an object whose velocity its track does not measure
-is doubtful (the ceiling's panel glimpsed after a fall it was last seen in). Only the
-ceiling answers with mechanisms, so a stack or dominoes trajectory of format 9 is read as
-format 10 (:data:`ROUTE_FORMATS`: the same classes and answers); an earlier ceiling one is
-refused (some of its still answers are now doubtful)."""
-ROUTE_FORMATS = (9,)
-"""Earlier layouts still read for stack and dominoes trajectories."""
+is doubtful; 11 the answers themselves with the tracks they were made from
+(:func:`~pss_drake.calibration_runs.answers_to_json`), so that the classes follow the class
+rules (:data:`~pss_drake.conformal.CLASS_RULES`) by :func:`reclassify`, not by a rerun.
+Earlier formats are refused."""
 CASES_PER_SCENARIO = 10
 MIN_SUPPORT = 0
 """By default only a sigma row without any training entry takes its event class's sigma: the
@@ -142,9 +145,10 @@ def trajectory_case(spec: TrajectorySpec) -> CaseSpec:
     return cases[spec.case_number]
 
 
-def run_trajectory(spec: TrajectorySpec) -> tuple[np.ndarray, np.ndarray, dict]:
+def run_trajectory(spec: TrajectorySpec) -> tuple[np.ndarray, np.ndarray, dict, str]:
     """Run one calibration trajectory: its error entries (``trajectory_errors``), the event
-    class of each answer (``trajectory_classes``) and metadata. The ``pss`` policy runs the
+    class of each answer (``trajectory_classes``), metadata, and the answers with what they
+    were made from (``answers_to_json``, for :func:`reclassify`). The ``pss`` policy runs the
     method as the benchmark does (its calibration's margin and the PSS filter's held rows);
     the answers and errors are recorded the same way."""
     case = trajectory_case(spec)
@@ -200,10 +204,10 @@ def run_trajectory(spec: TrajectorySpec) -> tuple[np.ndarray, np.ndarray, dict]:
     predictor: RecordingPredictor = recorder["predictor"]
     # Scored with the inventory the episode's occupancy uses (placed centres included).
     inventory = placed_inventory(ctx.model, objects)
-    errors = trajectory_errors(
-        predictor.records, truth, inventory, index_set, region=workspace(case)
-    )
-    classes = trajectory_classes(predictor.records, inventory, index_set, region=workspace(case))
+    region = workspace(case)
+    errors = trajectory_errors(predictor.records, truth, inventory, index_set, region=region)
+    classes = trajectory_classes(predictor.records, inventory, index_set, region=region)
+    answers = answers_to_json(predictor.records, inventory, region)
     meta = {
         "index": spec.index,
         "seed": spec.seed,
@@ -217,7 +221,7 @@ def run_trajectory(spec: TrajectorySpec) -> tuple[np.ndarray, np.ndarray, dict]:
         "invalid": sum(not r.prediction.valid for r in predictor.records),
         "error": None,
     }
-    return errors, classes, meta
+    return errors, classes, meta, answers
 
 
 def _policy_meta(spec: TrajectorySpec) -> dict:
@@ -237,39 +241,88 @@ def trajectory_path(directory: Path, index: int) -> Path:
 
 
 def save_trajectory(
-    directory: Path, errors: np.ndarray | None, meta: dict, classes: np.ndarray | None = None
+    directory: Path,
+    errors: np.ndarray | None,
+    meta: dict,
+    classes: np.ndarray | None = None,
+    answers: str | None = None,
 ) -> Path:
-    """Save one trajectory (``errors`` and ``classes`` None for a failed one)."""
+    """Save one trajectory (``errors``, ``classes`` and ``answers`` None for a failed one);
+    ``answers`` is :func:`~pss_drake.calibration_runs.answers_to_json` of its run, which
+    :func:`reclassify` reads."""
     path = trajectory_path(directory, meta["index"])
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".tmp.npz")
     array = np.zeros(0) if errors is None else errors.astype(np.float32)
     labels = np.zeros(0, dtype=np.int8) if classes is None else classes.astype(np.int8)
-    meta = {**meta, "format": TRAJECTORY_FORMAT}
-    np.savez_compressed(tmp, errors=array, classes=labels, meta=json.dumps(meta))
+    meta = {**meta, "format": TRAJECTORY_FORMAT, "class_rules": CLASS_RULES}
+    np.savez_compressed(
+        tmp, errors=array, classes=labels, meta=json.dumps(meta), answers=answers or ""
+    )
     tmp.replace(path)
     return path
 
 
 def load_trajectory(path: Path) -> tuple[np.ndarray | None, np.ndarray | None, dict]:
     """``(errors, classes, meta)`` of a saved trajectory (arrays None for a failed one).
-    Raises ``ValueError`` for a file of another format (older ones lack event classes, or
-    some of them, :data:`TRAJECTORY_FORMAT`), other than a stack or dominoes file of
-    :data:`ROUTE_FORMATS`."""
+    Raises ``ValueError`` for a file of another format (:data:`TRAJECTORY_FORMAT`), or one
+    whose classes were filed by other class rules than this code's
+    (:data:`~pss_drake.conformal.CLASS_RULES`; :func:`reclassify` mends that)."""
     with np.load(path) as f:
-        meta = json.loads(str(f["meta"]))
-        readable = meta.get("format") == TRAJECTORY_FORMAT or (
-            meta.get("scenario") != "ceiling" and meta.get("format") in ROUTE_FORMATS
-        )
-        if not readable:
-            raise ValueError(
-                f"{path} is a calibration trajectory of format {meta.get('format', 1)}, this "
-                f"code reads format {TRAJECTORY_FORMAT} (with its event classes); delete the "
-                "trajectory folder and run `pss-drake calibrate` again"
-            )
+        meta = _readable_meta(path, f)
         if meta.get("error"):
             return None, None, meta
+        if meta.get("class_rules") != CLASS_RULES:
+            raise ValueError(
+                f"{path} was classified by class rules {meta.get('class_rules')}, this code "
+                f"files answers by rules {CLASS_RULES}; run `pss-drake calibrate --dir DIR "
+                "--reclassify` to file its saved answers anew"
+            )
         return np.asarray(f["errors"], dtype=float), np.asarray(f["classes"]), meta
+
+
+def _readable_meta(path: Path, archive) -> dict:
+    """The metadata of the open trajectory file ``archive`` at ``path``; ``ValueError`` for a
+    file of another format than :data:`TRAJECTORY_FORMAT`."""
+    meta = json.loads(str(archive["meta"]))
+    if meta.get("format") != TRAJECTORY_FORMAT:
+        raise ValueError(
+            f"{path} is a calibration trajectory of format {meta.get('format', 1)}, this "
+            f"code reads format {TRAJECTORY_FORMAT} (with its event classes and the answers "
+            "they were filed from); delete the trajectory folder and run `pss-drake "
+            "calibrate` again"
+        )
+    return meta
+
+
+def reclassify(directory: Path, indices: Iterable[int] | None = None) -> int:
+    """File the saved answers of the trajectories ``indices`` (default: every saved one) of
+    ``directory`` by this code's class rules
+    (:func:`~pss_drake.calibration_runs.trajectory_classes`, as :func:`run_trajectory`
+    does) and rewrite their classes; errors and metadata stay, but for the class rules
+    recorded. Returns how many files were rewritten (failed trajectories have no classes and
+    are left as they are). Raises ``ValueError`` for a file of another format."""
+    folder = Path(directory) / "trajectories"
+    if indices is None:
+        paths = sorted(p for p in folder.glob("[0-9]*.npz") if ".tmp" not in p.name)
+    else:
+        paths = [trajectory_path(directory, i) for i in indices]
+    rewritten = 0
+    for path in paths:
+        with np.load(path) as f:
+            meta = _readable_meta(path, f)
+            if meta.get("error"):
+                continue
+            errors = np.asarray(f["errors"])
+            answers = str(f["answers"]) if "answers" in f.files else ""
+        if not answers:
+            raise ValueError(f"{path} keeps no answers to reclassify")
+        records, inventory, region = answers_from_json(answers)
+        index_set = scenario_index_set(meta["scenario"])
+        classes = trajectory_classes(records, inventory, index_set, region=region)
+        save_trajectory(Path(directory), errors, meta, classes, answers)
+        rewritten += 1
+    return rewritten
 
 
 def _run_and_save(
@@ -283,9 +336,9 @@ def _run_and_save(
     for index in indices:
         spec = TrajectorySpec(index, seed0, policy, calibration)
         try:
-            errors, classes, meta = run_trajectory(spec)
+            errors, classes, meta, answers = run_trajectory(spec)
         except Exception as error:  # noqa: BLE001 - a failed trajectory is recorded, not dropped
-            errors = classes = None
+            errors = classes = answers = None
             meta = {
                 "index": index,
                 "seed": spec.seed,
@@ -293,7 +346,7 @@ def _run_and_save(
                 **_policy_meta(spec),
                 "error": "".join(traceback.format_exception(error))[-4000:],
             }
-        save_trajectory(Path(directory), errors, meta, classes)
+        save_trajectory(Path(directory), errors, meta, classes, answers)
         metas.append(meta)
     return metas
 

@@ -19,9 +19,10 @@ The episode runner (camera, tracker, predictor, filter, Drake) is
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import mujoco
 import numpy as np
@@ -37,7 +38,7 @@ from pss_drake.conformal import (
     position_errors,
     within_reach,
 )
-from pss_drake.events import EventPrediction, Tracks
+from pss_drake.events import EventPrediction, ObjectEvent, ObjectTrack, Tracks
 from pss_drake.motion import ForecastError, MotionConfig, disk_nodes, forecast
 from pss_drake.mujoco_world import INTEGRATION, geom_aabbs, subtree_geoms
 from pss_drake.predictors.base import PredictionRequest, Predictor
@@ -103,6 +104,113 @@ class RecordingPredictor:
         latency = time.perf_counter() - start
         self.records.append(PredictionRecord(request.t_k, answer, request.tracks, latency))
         return answer
+
+
+def answers_to_json(
+    records: Sequence[PredictionRecord],
+    inventory: Sequence[SceneObject],
+    region: Region | None,
+) -> str:
+    """Everything :func:`trajectory_classes` reads, as JSON: every answer with the tracks it
+    was made from, the inventory the episode's occupancy used and the workspace. A saved
+    trajectory keeps it so that its event classes can be recomputed when the class rules
+    change (:func:`answers_from_json`), without running the episode again."""
+    return json.dumps(
+        {
+            "inventory": [asdict(o) for o in inventory],
+            "region": None if region is None else [float(v) for v in region],
+            "records": [_record_dict(r) for r in records],
+        }
+    )
+
+
+def answers_from_json(
+    text: str,
+) -> tuple[tuple[PredictionRecord, ...], tuple[SceneObject, ...], Region | None]:
+    """``(records, inventory, region)`` saved by :func:`answers_to_json`."""
+    raw = json.loads(text)
+    inventory = tuple(
+        SceneObject(**{k: tuple(v) if isinstance(v, list) else v for k, v in o.items()})
+        for o in raw["inventory"]
+    )
+    region = None if raw["region"] is None else tuple(float(v) for v in raw["region"])
+    return tuple(_record_from(r) for r in raw["records"]), inventory, region
+
+
+def _record_dict(record: PredictionRecord) -> dict:
+    p = record.prediction
+    return {
+        "t_k": float(record.t_k),
+        "latency": float(record.latency),
+        "prediction": {
+            "t_k": float(p.t_k),
+            "valid": bool(p.valid),
+            "reason": p.reason,
+            "source": p.source,
+            "events": [
+                {
+                    "object_id": e.object_id,
+                    "attachment_state": e.attachment_state,
+                    "mechanism": e.mechanism,
+                    "release_interval": None
+                    if e.release_interval is None
+                    else [float(v) for v in e.release_interval],
+                    "displacements": None
+                    if e.displacements is None
+                    else np.asarray(e.displacements, dtype=float).tolist(),
+                    "description": e.description,
+                }
+                for e in p.events
+            ],
+        },
+        "tracks": {
+            "t": float(record.tracks.t),
+            "tracks": [
+                {
+                    "object_id": t.object_id,
+                    "times": t.times.tolist(),
+                    "centroids": t.centroids.tolist(),
+                    "extent": t.extent.tolist(),
+                    "velocity": t.velocity.tolist(),
+                    "seen": bool(t.seen),
+                    "last_seen": float(t.last_seen),
+                }
+                for t in record.tracks.tracks
+            ],
+        },
+    }
+
+
+def _record_from(raw: dict) -> PredictionRecord:
+    p = raw["prediction"]
+    events = tuple(
+        ObjectEvent(
+            e["object_id"],
+            e["attachment_state"],
+            e["mechanism"],
+            None if e["release_interval"] is None else tuple(e["release_interval"]),
+            None if e["displacements"] is None else np.asarray(e["displacements"], dtype=float),
+            e["description"],
+        )
+        for e in p["events"]
+    )
+    prediction = EventPrediction(p["t_k"], events, p["valid"], p["reason"], p["source"])
+    tracks = Tracks(
+        raw["tracks"]["t"],
+        tuple(
+            ObjectTrack(
+                t["object_id"],
+                np.asarray(t["times"], dtype=float),
+                np.asarray(t["centroids"], dtype=float).reshape(-1, 3),
+                np.asarray(t["extent"], dtype=float),
+                np.asarray(t["velocity"], dtype=float),
+                t["seen"],
+                t["last_seen"],
+            )
+            for t in raw["tracks"]["tracks"]
+        ),
+    )
+    return PredictionRecord(raw["t_k"], prediction, tracks, raw["latency"])
 
 
 @dataclass(frozen=True, eq=False)

@@ -109,6 +109,11 @@ EVENT_CLASSES = ("still", "moving", "unseen", "doubtful", "grounded", "lost", "a
 object and class (:func:`class_key`)."""
 STILL_DISTANCE = 0.05
 """A displacement forecast that keeps the object within this of where it is says "still" [m]."""
+CLASS_RULES = 1
+"""Version of the rules :func:`answer_class` files answers by. Saved calibration
+trajectories record it with the answers they were made from, so a change of the rules
+(bump this) reclassifies them without running the episodes again
+(``pss-drake calibrate --reclassify``)."""
 LOST_AGE = 0.5
 """A displacement forecast of an object last seen moving more than this before ``t_k`` is
 ``"lost"`` [s] (the world model's carry-on, :attr:`~pss_drake.motion.MotionConfig.carry_on`)."""

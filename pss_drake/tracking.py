@@ -89,9 +89,9 @@ class TrackerConfig:
     given 0.13 m/s and answered moving (a 2.4 m disk). At 0.15 m, with the shipped
     calibration, ``pss`` reached the goal in 85 of the 120 hazardous configurations (stack
     6 of 40, was 1), 150 / 150 safe, but that calibration covered only 558 / 600 held-out
-    trajectories run with it (stack 159 / 200). Calibrations of its own (2026-12-22,
-    ``docs/experiments.md``) covered 574 / 600 held out but made the stack's still rows
-    2 m, and were 140 / 150 and 147 / 150 safe, so it stays off."""
+    trajectories run with it (stack 159 / 200). Calibrations of its own (2026-12-22 and
+    -23, ``docs/experiments.md``) covered 574-576 / 600 held out but were 140, 147 and
+    147 / 150 safe, with 84, 74 and 67 of the 120 hazardous goals, so it stays off."""
 
 
 @dataclass(frozen=True)

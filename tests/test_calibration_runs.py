@@ -14,12 +14,20 @@ from pss_drake.calibration_runs import (
     CALIBRATION_SEED,
     PredictionRecord,
     RecordingPredictor,
+    answers_from_json,
+    answers_to_json,
     object_truth,
     scenario_index_set,
     trajectory_classes,
     trajectory_errors,
 )
-from pss_drake.conformal import EVENT_CLASSES, IndexSet, load_calibration, save_calibration
+from pss_drake.conformal import (
+    CLASS_RULES,
+    EVENT_CLASSES,
+    IndexSet,
+    load_calibration,
+    save_calibration,
+)
 from pss_drake.events import EventPrediction, ObjectEvent, ObjectTrack, Tracks
 from pss_drake.mujoco_world import INTEGRATION
 from pss_drake.predictors.world_model import PRIOR_SEEDS
@@ -167,6 +175,50 @@ def test_answer_classes_follow_the_index_set():
     np.testing.assert_array_equal(classes, [[moving, 0, 0], [away, 0, 0], [0, 0, 0]])
 
 
+def test_saved_answers_give_back_the_records_and_their_classes():
+    # What a trajectory file keeps of its answers (an invalid one, a track never seen: NaN)
+    # is what the class rules read, to the bit.
+    records = list(_ball_and_box_records())
+    unseen = ObjectTrack(
+        "box",
+        np.zeros(0),
+        np.zeros((0, 3)),
+        np.full(3, np.nan),
+        np.full(3, np.nan),
+        False,
+        math.nan,
+    )
+    records.append(
+        PredictionRecord(
+            3.0, EventPrediction.invalid(3.0, "bad json", "vlm"), Tracks(3.0, (unseen,)), 0.25
+        )
+    )
+    region = (-1.0, 3.0, 1.0)
+    text = answers_to_json(records, [BALL, BOX], region)
+    back, inventory, got_region = answers_from_json(text)
+    assert inventory == (BALL, BOX) and got_region == region
+    assert [r.t_k for r in back] == [r.t_k for r in records]
+    assert not back[-1].prediction.valid and back[-1].prediction.reason == "bad json"
+    assert back[-1].latency == 0.25 and np.isnan(back[-1].tracks.get("box").last_seen)
+    for got, want in zip(back[:-1], records[:-1], strict=True):
+        for e, f in zip(got.prediction.events, want.prediction.events, strict=True):
+            assert (e.object_id, e.attachment_state, e.mechanism) == (
+                f.object_id,
+                f.attachment_state,
+                f.mechanism,
+            )
+            if f.displacements is not None:
+                np.testing.assert_array_equal(e.displacements, f.displacements)
+        for t, u in zip(got.tracks.tracks, want.tracks.tracks, strict=True):
+            np.testing.assert_array_equal(t.centroids, u.centroids)
+            np.testing.assert_array_equal(t.times, u.times)
+    for r in (None, region):
+        np.testing.assert_array_equal(
+            trajectory_classes(back, inventory, INDEX, region=r),
+            trajectory_classes(records, [BALL, BOX], INDEX, region=r),
+        )
+
+
 def test_a_low_object_the_answer_keeps_up_is_uncoverable():
     panel = SceneObject("panel", "panel", 0.62, shape="box", size=(1.16, 0.46, 0.076))
     index = IndexSet(("panel",), np.array([1.0]), np.array([0.5, 1.0]), horizon=2.0)
@@ -222,6 +274,7 @@ def test_calibrate_command_end_to_end(tmp_path, capsys):
         explain=0,
         json=True,
         policy="pss_no_conformal",
+        reclassify=False,
     )
     assert calibrate_cli.main(args) == 0
     figures = json.loads(capsys.readouterr().out)
@@ -274,31 +327,40 @@ def test_calibrate_command_end_to_end(tmp_path, capsys):
         "--sigma index --min-support 0 --quantile joint --no-class-split"
         in paper.settings["command"]
     )
-    # A stack or dominoes file of format 9 is read as it is (only the ceiling answers with
-    # mechanisms, whose still answers format 10 may make doubtful) ...
+    # Each file keeps its answers: filed anew by the same class rules they give the same
+    # classes; a file filed by other rules is refused until reclassified.
+    from pss_drake.diagrams.calibration import reclassify
+
     route = trajectory_path(args.dir, 1)
+    _, classes, meta = load_trajectory(route)
+    assert meta["scenario"] == "stack" and meta["class_rules"] == CLASS_RULES
     with np.load(route) as f:
-        meta = {**json.loads(str(f["meta"])), "format": 9}
-        assert meta["scenario"] != "ceiling"
-        classes = np.asarray(f["classes"])
-        np.savez_compressed(route, errors=f["errors"], classes=classes, meta=json.dumps(meta))
-    np.testing.assert_array_equal(load_trajectory(route)[1], classes)
-    # ... but one of an earlier format is refused (some of its answers would now be lost,
-    # away, or where a falling box lands), and so is a ceiling file of format 9.
-    with np.load(route) as f:
-        meta = {**json.loads(str(f["meta"])), "format": 8}
-        np.savez_compressed(route, errors=f["errors"], classes=f["classes"], meta=json.dumps(meta))
-    with pytest.raises(ValueError, match="format 8"):
-        load_trajectory(route)
-    ceiling = trajectory_path(args.dir, 0)
-    with np.load(ceiling) as f:
-        meta = {**json.loads(str(f["meta"])), "format": 9}
-        assert meta["scenario"] == "ceiling"
+        stale = {**json.loads(str(f["meta"])), "class_rules": CLASS_RULES - 1}
         np.savez_compressed(
-            ceiling, errors=f["errors"], classes=f["classes"], meta=json.dumps(meta)
+            route,
+            errors=f["errors"],
+            classes=np.zeros_like(f["classes"]),
+            meta=json.dumps(stale),
+            answers=f["answers"],
         )
-    with pytest.raises(ValueError, match="format 9"):
-        load_trajectory(ceiling)
+    with pytest.raises(ValueError, match="--reclassify"):
+        load_trajectory(route)
+    assert reclassify(args.dir, [1]) == 1
+    np.testing.assert_array_equal(load_trajectory(route)[1], classes)
+    assert reclassify(args.dir) == 5  # every saved file but the failed one
+    # A file saved without its answers cannot be refiled, and says so.
+    errors4, classes4, meta4 = load_trajectory(trajectory_path(args.dir, 4))
+    save_trajectory(args.dir, errors4, meta4, classes4)
+    with pytest.raises(ValueError, match="no answers"):
+        reclassify(args.dir, [4])
+    # A file of an earlier format (no saved answers) is refused.
+    with np.load(route) as f:
+        meta = {**json.loads(str(f["meta"])), "format": 10}
+        np.savez_compressed(route, errors=f["errors"], classes=f["classes"], meta=json.dumps(meta))
+    with pytest.raises(ValueError, match="format 10"):
+        load_trajectory(route)
+    with pytest.raises(ValueError, match="format 10"):
+        reclassify(args.dir, [1])
     # A trajectory file of the earlier format (no event classes) is refused, not misread.
     old = trajectory_path(args.dir, 2)
     with np.load(old) as f:
