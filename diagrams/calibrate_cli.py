@@ -47,7 +47,7 @@ per scenario (all that N_cal and 300 held out leave of 1690) with a q_hat per sc
 covered 290/300 (a re-split mean of 95.2 %) but put a 0.57 m outlier into the ceiling's still
 row, and the benchmark's goal rate fell from 59 % to 29 %: the largest error of a row grows
 with the rows' training set, so more is not better here. Measured again on 2026-12-22 with
-the joint q_hat: 160 per scenario gave q_hat 1.055 (shipped 1.369) and 287/300 held out, and
+the joint q_hat: 160 per scenario gave q_hat 1.055 (then shipped 1.369) and 287/300 held out, and
 shrank the fallen blocks' and the slabs' radii by a fifth, but the standing target's still
 row took 1.91 m from a benign trajectory whose target rolled off the stack by itself (the
 scene has no rolling resistance), and no benign stack configuration reached the goal. With

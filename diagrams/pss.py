@@ -76,8 +76,9 @@ def pss_perception(
     it); ``look_for`` (:data:`LOOK_FOR`) says whose disks: ``"rolling"`` the inventory's
     spheres, which the answers take to roll on once lost (:mod:`pss_drake.looking`), ``"any"``
     every object. Off by default, the robot facing along the route: the shipped calibration
-    was made so, and with it neither variant reaches the goal in the 84 hazardous
-    configurations the target asks for (README "Results"), before any recalibration."""
+    was made so, and with the one shipped until 2026-12-24 neither variant reaches the goal
+    in the 84 hazardous configurations the target asks for (``docs/experiments.md``), before
+    any recalibration."""
     looked_for((), look_for)  # an unknown choice is refused now, not when an episode is built
 
     def add(ctx: PerceptionContext) -> ConformalOccupancy:
