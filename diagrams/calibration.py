@@ -78,7 +78,7 @@ POLICIES = (DATA_POLICY, "pss")
 """Closed loops a trajectory can be run with: the data policy, or the deployed method ``pss``
 with the calibration under test in the loop, for held-out coverage where it is used (its
 disks make the robot stop where the data policy walks on, so it sees other things)."""
-TRAJECTORY_FORMAT = 11
+TRAJECTORY_FORMAT = 12
 """Layout of a saved trajectory: 2 adds the event class of every answer, 3 the class
 ``unseen`` (an answer for an object not measured yet), 5 the class ``doubtful``, 6 the class
 ``grounded``, 7 the class ``lost``, 8 the class ``away``
@@ -87,8 +87,11 @@ TRAJECTORY_FORMAT = 11
 answers); 10 a still mechanism answer of an object whose velocity its track does not measure
 is doubtful; 11 the answers themselves with the tracks they were made from
 (:func:`~pss_drake.calibration_runs.answers_to_json`), so that the classes follow the class
-rules (:data:`~pss_drake.conformal.CLASS_RULES`) by :func:`reclassify`, not by a rerun.
-Earlier formats are refused."""
+rules (:data:`~pss_drake.conformal.CLASS_RULES`) by :func:`reclassify`, not by a rerun;
+12 the world model's separation of rebuilt objects that start interpenetrating
+(:attr:`~pss_drake.predictors.world_model.RolloutConfig.separate`: other answers) and the
+time of the robot's first contact with a hazard (``first_hazard_contact_time``, None for a
+safe run; :func:`censor_after_contact`). Earlier formats are refused."""
 CASES_PER_SCENARIO = 10
 MIN_SUPPORT = 0
 """By default only a sigma row without any training entry takes its event class's sigma: the
@@ -217,6 +220,7 @@ def run_trajectory(spec: TrajectorySpec) -> tuple[np.ndarray, np.ndarray, dict, 
         "pose_index": spec.pose_index,
         **_policy_meta(spec),
         "episode": {k: row[k] for k in ("safe", "goal_reached", "wall_time", "sim_time")},
+        "first_hazard_contact_time": row["first_hazard_contact_time"],
         "latencies": [r.latency for r in predictor.records],
         "invalid": sum(not r.prediction.valid for r in predictor.records),
         "error": None,

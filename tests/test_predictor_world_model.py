@@ -671,3 +671,36 @@ def test_a_ball_out_of_view_rolls_through_its_lag_in_the_world():
     struck = answer.event("block")
     assert struck.attachment_state == "uncertain"
     assert struck.displacements[-1, 1] < -0.2
+
+
+def _ball_started_inside_a_block(separate: bool):
+    # A ball rolling at 0.3 m/s, its latest sample 0.15 m inside a box at rest (tracks are
+    # sampled at different times and carried on, so rebuilt objects can start overlapping).
+    block = SceneObject("block", "block", 0.35, shape="box", size=(0.4, 0.4, 0.4), mass=0.6)
+    ball = SceneObject("ball", "ball", radius=0.15, shape="sphere", size=(0.15,), mass=0.7)
+    t_k, times = 2.0, np.arange(1.5, 2.0 + 1e-9, 0.05)
+    v = np.array([0.3, 0.0, 0.0])
+    path = np.array([-0.2, 0.0, 0.15]) + (times - t_k)[:, None] * v
+    tracks = [
+        make_track("block", times, np.tile([0.0, 0.0, 0.2], (times.size, 1)), [0.4] * 3, [0] * 3),
+        make_track("ball", times, path, [0.3] * 3, v),
+    ]
+    rollout = dataclasses.replace(RolloutConfig(), separate=separate)
+    predictor = WorldModelPredictor(config=WorldModelConfig(rollout=rollout))
+    answer = predictor.predict(request(t_k, "stack", tracks, (block, ball)))
+    assert answer.valid, answer.reason
+    return answer.event("ball").displacements, answer.event("block").displacements
+
+
+def test_objects_started_inside_each_other_are_pushed_apart_not_thrown():
+    ball, block = _ball_started_inside_a_block(separate=True)
+    # The moving ball gives way to the box at rest: pushed out of it (0.15 m), then it
+    # bumps the box; nothing leaves faster than the 0.3 m/s measured.
+    assert np.abs(ball[0, 1] + 0.15) < 0.05
+    assert np.linalg.norm(ball[-1, 1:3] - ball[0, 1:3]) < 0.3 * 2.0
+    assert np.abs(block[-1, 1:3]).max() < 0.05
+    # Left to the contact solver, the overlap throws the ball back at ~0.9 m/s and shoves
+    # the box 0.4 m: what set the stack's widest sigma rows.
+    thrown, shoved = _ball_started_inside_a_block(separate=False)
+    assert np.linalg.norm(thrown[-1, 1:3] - thrown[0, 1:3]) > 1.5
+    assert np.abs(shoved[-1, 1]) > 0.2

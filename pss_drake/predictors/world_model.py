@@ -312,6 +312,21 @@ class RolloutConfig:
     height (a box on its largest face, or near it; a sphere on the floor) has nothing left
     to fall: asleep through every rollout it is answered ``grounded``, not ``secure``, m. A
     standing domino or a block on a stack still holds its fall; debris does not."""
+    separate: bool = True
+    """Rebuilt objects that start interpenetrating by more than ``separation_tolerance`` are
+    pushed apart before the rollouts (:func:`_separate`). Tracks are sampled at different
+    times, carried on, and started back along their velocities (:func:`_lagged_start`), so two
+    rebuilt objects may start inside each other, and MuJoCo's contact solver then throws them
+    apart: at ``t_k`` = 4 s of calibration trajectory 85 the stack's target, falling at
+    0.85 m/s past a block started 0.15 s back along its 1.2 m/s slide, left at 4.6 m/s in all
+    six hypotheses (11 m in 2.5 s). Of the 4108 object answers of the 60 stack training
+    trajectories, 69 moved an object more than 1 m/s faster than anything was measured
+    moving, and they set the widest stack sigma rows (the target's moving and lost rows,
+    4.5 and 5.1 m)."""
+    separation_tolerance: float = 0.005
+    """Penetration left to the contact solver, m (its soft contacts resolve this much gently)."""
+    separation_passes: int = 20
+    """Most pushes per rebuild; each moves every pair still overlapping apart once."""
     stack_gap: float = 0.1
     """Objects at rest one above the other (footprints overlapping) with a vertical gap up to
     this belong to one touching group even where they do not touch in the rebuild, m. A partial
@@ -652,6 +667,57 @@ def _build_model(
     return spec.compile()
 
 
+def _separate(
+    model: mujoco.MjModel,
+    data: mujoco.MjData,
+    bodies: np.ndarray,
+    give_way: np.ndarray,
+    cfg: RolloutConfig,
+) -> np.ndarray:
+    """Push apart the rebuilt objects (free ``bodies``, inventory order) that start
+    interpenetrating by more than :attr:`RolloutConfig.separation_tolerance`, moving their
+    start positions (``model.qpos0``, which ``mj_resetData`` restores) along the contact
+    normal; returns the start centres (n, 3).
+
+    ``give_way`` (n,) ranks who moves: of an overlapping pair the object of the higher rank
+    moves alone, two of one rank share the push, and two of rank 0 (objects rebuilt where the
+    scene placed them, whose layout does not overlap) are left to the solver. The floor never
+    moves: an object inside it is lifted. Pushes repeat, at most
+    :attr:`RolloutConfig.separation_passes` times, until no pair overlaps that much (an
+    object pushed into another is pushed again)."""
+    index = {int(b): k for k, b in enumerate(bodies)}
+    address = model.jnt_qposadr[model.body_jntadr[bodies]]
+    rank = np.asarray(give_way, dtype=int)
+    for _ in range(cfg.separation_passes):
+        mujoco.mj_resetData(model, data)
+        mujoco.mj_forward(model, data)
+        shift = np.zeros((len(bodies), 3))
+        for contact in data.contact[: data.ncon]:
+            depth = -float(contact.dist) - cfg.separation_tolerance
+            if depth <= 0.0:
+                continue
+            pair = [index.get(int(model.geom_bodyid[g])) for g in (contact.geom1, contact.geom2)]
+            level = np.array([-1 if k is None else rank[k] for k in pair])
+            if level.max() <= 0:
+                continue  # two placed objects (or one and the floor): the layout's own
+            share = (level == level.max()).astype(float)
+            share /= share.sum()
+            normal = np.asarray(contact.frame[:3], dtype=float)  # from geom1 toward geom2
+            for k, sign, part in zip(pair, (-1.0, 1.0), share, strict=True):
+                if k is not None and part > 0.0:
+                    push = sign * part * depth * normal
+                    # Of the object's contacts this pass, the largest push along each axis
+                    # (a box on a box touches at up to four points with one normal).
+                    shift[k] = np.where(np.abs(push) > np.abs(shift[k]), push, shift[k])
+        if not np.any(shift):
+            break
+        for k, adr in enumerate(address):
+            model.qpos0[adr : adr + 3] += shift[k]
+    mujoco.mj_resetData(model, data)
+    mujoco.mj_forward(model, data)
+    return np.array(data.xpos[bodies], dtype=float)
+
+
 def _touching_groups(
     model: mujoco.MjModel,
     data: mujoco.MjData,
@@ -833,7 +899,6 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
     start[landing, :2] = landed[landing, :2]
     dropped = lost | landing
     centres, quats, half, unmoved = _poses(inventory, start, velocities, cfg, dropped=dropped)
-    grounded = _grounded(inventory, centres, half, cfg)
     # Answers are displacements from where the forecast starts each object (the tracked
     # centre), but from the placed centre for one rebuilt there (its centroid's bias is no
     # motion).
@@ -841,6 +906,12 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
     model = _build_model(inventory, centres, quats, cfg)
     data = mujoco.MjData(model)
     bodies = np.array([model.body(obj.object_id).id for obj in inventory])
+    if cfg.separate:
+        # Moving objects (carried on, started back along their velocities) give way to
+        # objects at rest, and those to objects rebuilt where the scene placed them.
+        rank = np.where(unmoved, 0, np.where(_at_rest(velocities, cfg), 1, 2))
+        centres = _separate(model, data, bodies, rank, cfg)
+    grounded = _grounded(inventory, centres, half, cfg)
     at_rest, groups = _sleep_at_rest(
         model, data, bodies, _at_rest(velocities, cfg), centres, half, cfg
     )
