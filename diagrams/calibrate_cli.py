@@ -24,9 +24,12 @@ from pss_drake.conformal import (
 )
 
 from .calibration import (
+    AFTER_CONTACT,
+    AFTER_CONTACT_DEFAULT,
     DATA_POLICY,
     MIN_SUPPORT,
     POLICIES,
+    after_contact_of,
     calibration_from_runs,
     coverage_of_held_out,
     generate,
@@ -109,6 +112,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="joint",
         help="one joint q_hat of all the scores (default), or a q_hat per scenario from its"
         " own scores (coverage scenario by scenario)",
+    )
+    parser.add_argument(
+        "--after-contact",
+        choices=AFTER_CONTACT,
+        default=None,
+        help="score every index entry, or leave out (censor) those after the robot's first"
+        f" contact with a hazard (default when calibrating: {AFTER_CONTACT_DEFAULT}; with"
+        " --calibration FILE: as FILE was made, or as given, for --coverage)",
     )
     parser.add_argument(
         "--resplits",
@@ -236,11 +247,13 @@ def main(args: argparse.Namespace) -> int:
             pooling=args.sigma,
             quantile=args.quantile,
             min_support=args.min_support,
+            after_contact=args.after_contact or AFTER_CONTACT_DEFAULT,
         )
         out = save_calibration(args.out or args.dir / "calibration.json", calibration)
     figures = {
         "calibration": str(out),
         "policy": policy,
+        "after_contact": after_contact_of(calibration),
         "q_hat": calibration.q_hat,
         "quantile": calibration.quantile,
         "q_hat_per_part": calibration.q_hats,
@@ -258,13 +271,20 @@ def main(args: argparse.Namespace) -> int:
         **_latency_figures(args.dir, range(n_fit) if args.calibration is None else indices),
     }
     if args.coverage:
-        held_out = held_out_scores(args.dir, calibration, test)
+        held_out = held_out_scores(args.dir, calibration, test, args.after_contact)
         report = coverage_of_held_out(calibration, held_out)
+        figures["coverage_after_contact"] = args.after_contact or after_contact_of(calibration)
         figures["coverage"] = {
             "overall": _coverage_dict(report.overall),
             **{k: _coverage_dict(v) for k, v in report.per_scenario.items()},
         }
         if args.resplits > 0:
+            if args.after_contact not in (None, after_contact_of(calibration)):
+                raise SystemExit(
+                    "pss-drake calibrate: --resplits pools the held-out scores with the"
+                    " calibration's own, so they must be scored as it was made"
+                    f" ({after_contact_of(calibration)})"
+                )
             resplit = resplit_coverage(calibration, held_out, args.resplits)
             lo, hi = resplit.quantiles()
             figures["resplit_coverage"] = {
@@ -284,7 +304,10 @@ def main(args: argparse.Namespace) -> int:
         return 0
     q = calibration.q_hat
     kind = "the largest scenario's" if calibration.quantile == "part" else "joint"
-    print(f"calibration: {out}")
+    print(
+        f"calibration: {out} (entries after the robot's first hazard contact:"
+        f" {figures['after_contact']})"
+    )
     print(
         f"q_hat = {q:.3f} ({kind}; delta {calibration.delta}, N_cal {calibration.n_cal}, "
         f"N_train {sum(calibration.n_train.values())})"
@@ -305,6 +328,12 @@ def main(args: argparse.Namespace) -> int:
     if args.coverage:
         if policy != DATA_POLICY:
             print(f"held-out trajectories run with {policy} and this calibration in the loop")
+        rule = figures["coverage_after_contact"]
+        print(
+            "coverage of every index entry"
+            if rule == "scored"
+            else "coverage of the entries before the robot's first hazard contact"
+        )
         for k, c in figures["coverage"].items():
             lo, hi = c["interval"]
             print(

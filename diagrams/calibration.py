@@ -54,6 +54,7 @@ from pss_drake.conformal import (
     CLASS_RULES,
     DELTA,
     CalibrationSet,
+    IndexSet,
     calibrate_set,
     coverage_of_counts,
     coverage_of_scores,
@@ -93,6 +94,12 @@ rules (:data:`~pss_drake.conformal.CLASS_RULES`) by :func:`reclassify`, not by a
 time of the robot's first contact with a hazard (``first_hazard_contact_time``, None for a
 safe run; :func:`censor_after_contact`). Earlier formats are refused."""
 CASES_PER_SCENARIO = 10
+AFTER_CONTACT = ("scored", "censored")
+"""What the scores do with the entries after the robot's first contact with a hazard
+(:func:`censor_after_contact`): ``"scored"`` keeps every entry of the index set;
+``"censored"`` leaves out those whose future time lies after the contact."""
+AFTER_CONTACT_DEFAULT = "scored"
+"""How ``pss-drake calibrate`` treats them unless told."""
 MIN_SUPPORT = 0
 """By default only a sigma row without any training entry takes its event class's sigma: the
 shipped calibration was made so. ``--min-support 10`` (a row with entries from fewer than 10
@@ -430,16 +437,70 @@ def _digest(label: str | None) -> str | None:
     return None if label is None else label.rsplit("@", 1)[-1]
 
 
-def _gather(directory: Path, indices: Iterable[int], class_split: bool = True):
+def censor_after_contact(
+    errors: np.ndarray, index_set: IndexSet, contact_time: float | None
+) -> np.ndarray:
+    """``errors`` (object, observation, future) of one trajectory with every entry whose
+    future time ``t_k + s`` lies after ``contact_time`` (the robot's first contact with a
+    hazard; None: the run was safe) made NaN, no entry, as one without a prediction is.
+
+    The world model has no robot in it, so it cannot foresee what the robot's touch does to
+    what it touches, and a run the data policy let strike the stack erred by metres after the
+    strike (the ball stopped against the robot, a block shoved). The occupancy is there so
+    that the first contact does not happen; after it the episode counts as unsafe whatever
+    the forecast. With the entries after it left out, the coverage a calibration states is
+    that every object was inside its disk at every entry until the robot first touched a
+    hazard."""
+    errors = np.array(errors, dtype=float, copy=True)
+    if contact_time is None:
+        return errors
+    contact = float(contact_time)
+    if not np.isfinite(contact):
+        raise ValueError(f"the first contact time must be finite or None, got {contact_time!r}")
+    at = index_set.observation_times[:, None] + index_set.future_times[None, :]
+    errors[:, at > contact + 1e-9] = np.nan
+    return errors
+
+
+def _contact_time(meta: dict, path: Path) -> float | None:
+    if "first_hazard_contact_time" not in meta:
+        raise ValueError(f"{path} does not record the robot's first hazard contact")
+    return meta["first_hazard_contact_time"]
+
+
+def after_contact_of(calibration: CalibrationSet) -> str:
+    """What ``calibration`` did with the entries after the robot's first hazard contact
+    (:data:`AFTER_CONTACT`; a file without the setting scored every entry)."""
+    rule = calibration.settings.get("after_contact", "scored")
+    if rule not in AFTER_CONTACT:
+        raise ValueError(f"unknown after_contact setting {rule!r}; expected one of {AFTER_CONTACT}")
+    return rule
+
+
+def _gather(
+    directory: Path,
+    indices: Iterable[int],
+    class_split: bool = True,
+    after_contact: str = "scored",
+):
     """Errors per scenario of the trajectories ``indices`` (a failed one: all +inf), on the
-    class-split index set (``split_by_class``) or the plain one."""
+    class-split index set (``split_by_class``) or the plain one; ``after_contact``
+    (:data:`AFTER_CONTACT`) ``"censored"`` leaves out the entries after the robot's first
+    hazard contact (:func:`censor_after_contact`)."""
+    if after_contact not in AFTER_CONTACT:
+        raise ValueError(f"after_contact must be one of {AFTER_CONTACT}, got {after_contact!r}")
     out: dict[str, list[np.ndarray]] = {s: [] for s in SCENARIOS}
     metas = []
     for i in indices:
-        errors, classes, meta = load_trajectory(trajectory_path(directory, i))
+        path = trajectory_path(directory, i)
+        errors, classes, meta = load_trajectory(path)
         if errors is None:
             errors = np.full(scenario_index_set(meta["scenario"]).shape, np.inf)
             classes = np.zeros(errors.shape[:2], dtype=np.int8)
+        elif after_contact == "censored":
+            errors = censor_after_contact(
+                errors, scenario_index_set(meta["scenario"]), _contact_time(meta, path)
+            )
         if class_split:
             errors = split_by_class(errors[None], classes[None])[0]
         out[meta["scenario"]].append(errors)
@@ -464,6 +525,7 @@ def calibration_from_runs(
     pooling: str = "row",
     quantile: str = "joint",
     min_support: int = MIN_SUPPORT,
+    after_contact: str = "scored",
 ) -> CalibrationSet:
     """The calibration set of trajectories ``0 … n_train - 1`` (sigma) and ``n_train …
     n_train + n_cal - 1`` (scores, q_hat) saved in ``directory``.
@@ -480,11 +542,13 @@ def calibration_from_runs(
     joint q_hat, or one per scenario (:class:`~pss_drake.conformal.CalibrationSet`).
     ``min_support`` (:data:`MIN_SUPPORT`): a row fewer training trajectories than that have an
     entry of also takes its class's sigma where larger (see
-    :func:`~pss_drake.conformal.sigma_table`). Raises ``ValueError`` for a trajectory run
-    with another closed loop than the data policy (:func:`check_closed_loop`)."""
+    :func:`~pss_drake.conformal.sigma_table`). ``after_contact`` (:data:`AFTER_CONTACT`):
+    whether the entries after the robot's first hazard contact are scored, or left out of
+    sigma and the scores alike (:func:`censor_after_contact`). Raises ``ValueError`` for a
+    trajectory run with another closed loop than the data policy (:func:`check_closed_loop`)."""
     check_closed_loop(directory, range(n_train + n_cal), DATA_POLICY)
-    train, train_meta = _gather(directory, range(n_train), class_split)
-    cal, cal_meta = _gather(directory, range(n_train, n_train + n_cal), class_split)
+    train, train_meta = _gather(directory, range(n_train), class_split, after_contact)
+    cal, cal_meta = _gather(directory, range(n_train, n_train + n_cal), class_split, after_contact)
     index_sets = {s: scenario_index_set(s, class_split=class_split) for s in SCENARIOS}
     failed = sum(m.get("error") is not None for m in (*train_meta, *cal_meta))
     settings = {
@@ -495,11 +559,13 @@ def calibration_from_runs(
         "n_cal": n_cal,
         "failed_trajectories": failed,
         "class_split": class_split,
+        "after_contact": after_contact,
         "split": "by whole trajectory: the first n_train of the stream train sigma, the next "
         "n_cal give the scores",
         "command": f"pss-drake calibrate --n-train {n_train} --n-cal {n_cal} --seed {seed0} "
         f"--sigma {pooling} --min-support {min_support} --quantile {quantile} "
-        + ("--class-split" if class_split else "--no-class-split"),
+        + ("--class-split" if class_split else "--no-class-split")
+        + f" --after-contact {after_contact}",
     }
     return calibrate_set(
         train,
@@ -520,14 +586,20 @@ class CoverageReport:
 
 
 def held_out_scores(
-    directory: Path, calibration: CalibrationSet, indices: Iterable[int]
+    directory: Path,
+    calibration: CalibrationSet,
+    indices: Iterable[int],
+    after_contact: str | None = None,
 ) -> dict[str, np.ndarray]:
     """The scores of held-out trajectories ``indices`` per scenario, each on its part's sigma
-    (scenarios without any left out)."""
+    (scenarios without any left out), with the entries after the robot's first hazard contact
+    treated as ``after_contact`` says (:data:`AFTER_CONTACT`; None: as the calibration treated
+    them, :func:`after_contact_of`, which is what its guarantee is about)."""
     split = {calibration.part(s).index_set.class_split for s in calibration.parts}
     if len(split) != 1:
         raise ValueError("a calibration set with both class-split and plain parts")
-    test, _ = _gather(directory, indices, split.pop())
+    rule = after_contact_of(calibration) if after_contact is None else after_contact
+    test, _ = _gather(directory, indices, split.pop(), rule)
     out = {}
     for s, errors in test.items():
         if errors.shape[0]:

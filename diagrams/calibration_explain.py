@@ -23,7 +23,7 @@ import numpy as np
 
 from pss_drake.conformal import CalibrationError, CalibrationSet, normalised_errors
 
-from .calibration import _gather
+from .calibration import _gather, after_contact_of
 
 _STAND_IN = "a stand-in or the floor (no training error of its own that large)"
 _SAME = 1e-9
@@ -121,8 +121,9 @@ def explain_calibration(
     if len(class_split) != 1:
         raise CalibrationError("a calibration set with both class-split and plain parts")
     split = class_split.pop()
-    train, train_meta = _gather(directory, range(n_train), split)
-    cal, cal_meta = _gather(directory, range(n_train, n_train + n_cal), split)
+    rule = after_contact_of(calibration)
+    train, train_meta = _gather(directory, range(n_train), split, rule)
+    cal, cal_meta = _gather(directory, range(n_train, n_train + n_cal), split, rule)
     train_meta, cal_meta = _by_scenario(train_meta), _by_scenario(cal_meta)
     q = calibration.q_hats
     rows: list[RowReport] = []

@@ -275,6 +275,7 @@ def test_calibrate_command_end_to_end(tmp_path, capsys):
         json=True,
         policy="pss_no_conformal",
         reclassify=False,
+        after_contact=None,
     )
     assert calibrate_cli.main(args) == 0
     figures = json.loads(capsys.readouterr().out)
@@ -297,6 +298,9 @@ def test_calibrate_command_end_to_end(tmp_path, capsys):
     allowed = {EVENT_CLASSES.index(c) for c in ("still", "moving")}
     assert classes.shape == errors.shape[:2] and set(np.unique(classes)) <= allowed
     assert meta["seed"] == CALIBRATION_SEED and meta["episode"]["sim_time"] >= 20.0
+    # When the robot first touched a hazard (None: it never did; a run that did is unsafe).
+    contact = meta["first_hazard_contact_time"]
+    assert contact is None or (not meta["episode"]["safe"] and 0.0 < contact <= 20.0)
     # An answer every second from 1 s to the horizon (the index set uses 1 ... 19 s).
     assert len(meta["latencies"]) == 20
     report = held_out_coverage(args.dir, cal, range(3, 6))
@@ -545,3 +549,98 @@ def test_coverage_in_the_closed_loop_that_uses_the_calibration(tmp_path, capsys)
     cal_file.write_text(json.dumps(raw))
     with pytest.raises(SystemExit, match="calibration"):
         calibrate_cli.main(parser.parse_args(["--dir", str(runs), *pss]))
+
+
+def test_entries_after_the_first_hazard_contact_can_be_left_out(tmp_path, capsys):
+    # What the robot's touch does to an object is not the world model's to foresee: with
+    # after_contact="censored" the entries whose future time lies after the trajectory's first
+    # hazard contact are no entries, in sigma, the scores and held-out coverage alike.
+    from pss_drake.diagrams import calibrate_cli
+    from pss_drake.diagrams.calibration import (
+        calibration_from_runs,
+        censor_after_contact,
+        held_out_scores,
+        save_trajectory,
+    )
+
+    ix = scenario_index_set("stack")
+    errors = np.ones(ix.shape)
+    censored = censor_after_contact(errors, ix, 4.0)
+    at = ix.observation_times[:, None] + ix.future_times[None, :]
+    assert np.all(np.isnan(censored[:, at > 4.0 + 1e-9]))
+    assert np.all(censored[:, at <= 4.0 + 1e-9] == 1.0)
+    np.testing.assert_array_equal(censor_after_contact(errors, ix, None), errors)
+    with pytest.raises(ValueError, match="finite"):
+        censor_after_contact(errors, ix, float("nan"))
+
+    # Trajectories whose errors grow 10-fold once the robot has struck the stack at 5 s.
+    rng = np.random.default_rng(7)
+    scenarios = ("ceiling", "stack", "dominoes")
+    for i in range(150):
+        scenario = scenarios[i % 3]
+        index_set = scenario_index_set(scenario)
+        e = rng.gamma(2.0, 0.1, size=index_set.shape)
+        contact = None
+        if scenario == "stack" and i % 2:
+            contact = 5.0
+            t = index_set.observation_times[:, None] + index_set.future_times[None, :]
+            e[:, t > contact] *= 10.0
+        meta = {
+            "index": i,
+            "scenario": scenario,
+            "latencies": [0.01],
+            "invalid": 0,
+            "first_hazard_contact_time": contact,
+        }
+        save_trajectory(tmp_path, e, meta, np.zeros(index_set.shape[:2], dtype=np.int8))
+    scored = calibration_from_runs(tmp_path, n_train=30, n_cal=60)
+    kept = calibration_from_runs(tmp_path, n_train=30, n_cal=60, after_contact="censored")
+    assert scored.settings["after_contact"] == "scored"
+    assert kept.settings["after_contact"] == "censored"
+    assert kept.part("stack").sigma.max() < scored.part("stack").sigma.max() / 3
+    np.testing.assert_array_equal(kept.part("ceiling").sigma, scored.part("ceiling").sigma)
+    # Held out: scored as the calibration was made, unless asked otherwise.
+    test = range(90, 150)
+    as_made = held_out_scores(tmp_path, kept, test)
+    every = held_out_scores(tmp_path, kept, test, after_contact="scored")
+    assert np.all(every["stack"] >= as_made["stack"])
+    assert every["stack"].max() > 3 * as_made["stack"].max()
+    # The command records the rule in the file and says which coverage it reports.
+    parser = argparse.ArgumentParser()
+    calibrate_cli.add_arguments(parser)
+    argv = ["--dir", str(tmp_path), "--n-train", "30", "--n-cal", "60", "--n-test", "60"]
+    out = tmp_path / "censored.json"
+    args = parser.parse_args([*argv, "--after-contact", "censored", "--out", str(out), "--json"])
+    assert calibrate_cli.main(args) == 0
+    figures = json.loads(capsys.readouterr().out)
+    assert figures["after_contact"] == "censored"
+    assert load_calibration(out).settings["after_contact"] == "censored"
+    args = parser.parse_args([*argv, "--calibration", str(out), "--coverage"])
+    assert calibrate_cli.main(args) == 0
+    assert "before the robot's first hazard contact" in capsys.readouterr().out
+    args = parser.parse_args(
+        [*argv, "--calibration", str(out), "--coverage", "--after-contact", "scored", "--json"]
+    )
+    assert calibrate_cli.main(args) == 0
+    assert json.loads(capsys.readouterr().out)["coverage_after_contact"] == "scored"
+    with pytest.raises(SystemExit, match="scored as it was made"):
+        calibrate_cli.main(
+            parser.parse_args(
+                [
+                    *argv,
+                    "--calibration",
+                    str(out),
+                    "--coverage",
+                    "--resplits",
+                    "5",
+                    "--after-contact",
+                    "scored",
+                ]
+            )
+        )
+    # A trajectory that does not record the contact cannot be censored.
+    meta = {"index": 0, "scenario": "ceiling", "latencies": [0.01], "invalid": 0}
+    ix0 = scenario_index_set("ceiling")
+    save_trajectory(tmp_path, np.ones(ix0.shape), meta, np.zeros(ix0.shape[:2], dtype=np.int8))
+    with pytest.raises(ValueError, match="first hazard contact"):
+        calibration_from_runs(tmp_path, n_train=30, n_cal=60, after_contact="censored")
