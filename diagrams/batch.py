@@ -24,7 +24,17 @@ from pss_drake.scenarios.base import N_POSES, CaseSpec
 
 RESULTS_FILE = "results.jsonl"
 EPISODES_PER_WORKER = 25
-"""A local worker process is replaced after this many episodes (bounded memory)."""
+"""A local worker process is replaced after this many episodes (bounded memory); with one
+worker, up to this many episodes run in this process (:func:`runs_in_process`)."""
+
+
+def runs_in_process(workers: int, pending: int, limit: int = EPISODES_PER_WORKER) -> bool:
+    """Whether ``pending`` episodes with ``workers`` workers run in this process: only with
+    one worker and at most ``limit`` of them. Every episode leaves ~100 MB behind (its
+    diagram and MuJoCo models are not freed), so a long run with one worker still runs in a
+    subprocess that is replaced (a calibration run of 600 trajectories in its own process was
+    killed at 24 GB after 280)."""
+    return workers <= 1 and pending <= limit
 
 
 @dataclass(frozen=True)
@@ -153,10 +163,11 @@ def _with_calibration(config: Configuration, row: dict) -> dict:
 
 
 def _local(pending: list[Configuration], workers: int) -> Iterator[dict]:
-    if workers <= 1:
+    if runs_in_process(workers, len(pending)):
         for config in pending:
             yield run_configuration(config)
         return
+    workers = max(workers, 1)
     # A fresh pool for every EPISODES_PER_WORKER episodes per worker: each episode leaves
     # ~100 MB behind (its diagram and MuJoCo models are not freed). (The pool's own
     # max_tasks_per_child hung after the first renewal on Python 3.11.)

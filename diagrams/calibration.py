@@ -67,6 +67,7 @@ from pss_drake.scenarios import registry
 from pss_drake.scenarios.base import N_POSES, CaseSpec, placed_inventory
 from pss_drake.scenarios.registry import SCENARIOS
 
+from .batch import runs_in_process
 from .episode import build_episode, run_episode
 from .methods import calibration_file, calibration_label
 from .pss import pss_filter_config, pss_perception
@@ -89,11 +90,12 @@ answers); 10 a still mechanism answer of an object whose velocity its track does
 is doubtful; 11 the answers themselves with the tracks they were made from
 (:func:`~pss_drake.calibration_runs.answers_to_json`), so that the classes follow the class
 rules (:data:`~pss_drake.conformal.CLASS_RULES`) by :func:`reclassify`, not by a rerun;
-12 the world model's separation of rebuilt objects that start interpenetrating
-(:attr:`~pss_drake.predictors.world_model.RolloutConfig.separate`: other answers) and the
-time of the robot's first contact with a hazard (``first_hazard_contact_time``, None for a
-safe run; :func:`censor_after_contact`). Earlier formats are refused."""
+12 the time of the robot's first contact with a hazard (``first_hazard_contact_time``, None
+for a safe run; :func:`censor_after_contact`). Earlier formats are refused."""
 CASES_PER_SCENARIO = 10
+IN_PROCESS_TRAJECTORIES = 20
+"""With one worker, up to this many pending trajectories run in this process; more run in a
+fresh subprocess per group (:func:`~pss_drake.diagrams.batch.runs_in_process`)."""
 AFTER_CONTACT = ("scored", "censored")
 """What the scores do with the entries after the robot's first contact with a hazard
 (:func:`censor_after_contact`): ``"scored"`` keeps every entry of the index set;
@@ -387,16 +389,15 @@ def generate(
         groups.setdefault((i // BLOCK, i % len(SCENARIOS)), []).append(i)
     metas: list[dict] = []
     progress = tqdm(total=len(pending), desc="calibration trajectories")
-    if workers <= 1:
+    if runs_in_process(workers, len(pending), IN_PROCESS_TRAJECTORIES):
         for group in groups.values():
             metas.extend(_run_and_save(str(directory), group, seed0, policy, calibration))
             progress.update(len(group))
         progress.close()
         return metas
-    # A fresh process per group: each episode leaves ~100 MB behind (its diagram and MuJoCo
-    # models are not freed), which over a few hundred trajectories exhausts the memory.
+    # A fresh process per group: each episode leaves ~100 MB behind (runs_in_process).
     with ProcessPoolExecutor(
-        max_workers=workers, mp_context=get_context("spawn"), max_tasks_per_child=1
+        max_workers=max(workers, 1), mp_context=get_context("spawn"), max_tasks_per_child=1
     ) as pool:
         futures = {
             pool.submit(_run_and_save, str(directory), g, seed0, policy, calibration): g

@@ -37,3 +37,15 @@ def test_process_pool_and_ray_reproduce_the_same_rows(tmp_path):
 def test_unknown_executor_is_refused(tmp_path):
     with pytest.raises(ValueError, match="unknown executor"):
         run_batch(_short_configs(), tmp_path, executor="slurm", progress=False)
+
+
+def test_only_short_single_worker_runs_stay_in_this_process():
+    # Every episode leaves memory behind, so a long run with one worker goes to a
+    # subprocess that is replaced, as runs with several workers do.
+    from pss_drake.diagrams.batch import EPISODES_PER_WORKER, runs_in_process
+
+    assert runs_in_process(1, 3)
+    assert runs_in_process(0, EPISODES_PER_WORKER)
+    assert not runs_in_process(1, EPISODES_PER_WORKER + 1)
+    assert not runs_in_process(2, 1)
+    assert runs_in_process(1, 20, limit=20) and not runs_in_process(1, 21, limit=20)

@@ -312,17 +312,23 @@ class RolloutConfig:
     height (a box on its largest face, or near it; a sphere on the floor) has nothing left
     to fall: asleep through every rollout it is answered ``grounded``, not ``secure``, m. A
     standing domino or a block on a stack still holds its fall; debris does not."""
-    separate: bool = True
-    """Rebuilt objects that start interpenetrating by more than ``separation_tolerance`` are
-    pushed apart before the rollouts (:func:`_separate`). Tracks are sampled at different
-    times, carried on, and started back along their velocities (:func:`_lagged_start`), so two
-    rebuilt objects may start inside each other, and MuJoCo's contact solver then throws them
-    apart: at ``t_k`` = 4 s of calibration trajectory 85 the stack's target, falling at
-    0.85 m/s past a block started 0.15 s back along its 1.2 m/s slide, left at 4.6 m/s in all
-    six hypotheses (11 m in 2.5 s). Of the 4108 object answers of the 60 stack training
-    trajectories, 69 moved an object more than 1 m/s faster than anything was measured
-    moving, and they set the widest stack sigma rows (the target's moving and lost rows,
-    4.5 and 5.1 m)."""
+    separate: bool = False
+    """Push apart rebuilt objects that start interpenetrating by more than
+    ``separation_tolerance`` before the rollouts (:func:`_separate`); off by default. Tracks
+    are sampled at different times, carried on, and started back along their velocities
+    (:func:`_lagged_start`), so two rebuilt objects may start inside each other, and MuJoCo's
+    contact solver then throws them apart: at ``t_k`` = 4 s of calibration trajectory 85 the
+    stack's target, falling at 0.85 m/s past a block started 0.15 s back along its 1.2 m/s
+    slide, left at 4.6 m/s in all six hypotheses (11 m in 2.5 s). Of the 4108 object answers
+    of the 60 stack training trajectories, 69 moved an object more than 1 m/s faster than
+    anything was measured moving, and they set the widest stack sigma rows (the target's
+    moving and lost rows, 4.5 and 5.1 m). On, and recalibrated, the rows shrink (4.5 -> 3.9 m
+    and 5.1 -> 4.3 m) but ``pss`` is hit in 11 stack configurations of the benchmark
+    (``docs/experiments.md``, 2026-12-24): the thrown-out target had made the early answers'
+    disks wide, and without it the answer at ``t_k`` = 2 s, the mean of hypotheses of which
+    only some topple the target, lets the robot walk up to the stack before the strike. So
+    the shipped world model leaves the overlap to the solver until an answer carries its
+    hypotheses' spread."""
     separation_tolerance: float = 0.005
     """Penetration left to the contact solver, m (its soft contacts resolve this much gently)."""
     separation_passes: int = 20
