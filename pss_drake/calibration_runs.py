@@ -159,6 +159,11 @@ def _record_dict(record: PredictionRecord) -> dict:
                     if e.displacements is None
                     else np.asarray(e.displacements, dtype=float).tolist(),
                     "description": e.description,
+                    **(
+                        {}
+                        if e.hypotheses is None
+                        else {"hypotheses": np.asarray(e.hypotheses, dtype=float).tolist()}
+                    ),
                 }
                 for e in p.events
             ],
@@ -191,6 +196,7 @@ def _record_from(raw: dict) -> PredictionRecord:
             None if e["release_interval"] is None else tuple(e["release_interval"]),
             None if e["displacements"] is None else np.asarray(e["displacements"], dtype=float),
             e["description"],
+            None if e.get("hypotheses") is None else np.asarray(e["hypotheses"], dtype=float),
         )
         for e in p["events"]
     )

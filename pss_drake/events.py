@@ -40,6 +40,10 @@ MAX_SPEED = 8.0
 DT_TOLERANCE = 1e-6
 """Tolerance on the dt grid, s."""
 MAX_DESCRIPTION = 500
+MAX_HYPOTHESES = 32
+"""Most displacement hypotheses one object's answer may give."""
+MEAN_TOLERANCE = 0.01
+"""The displacements of an answer with hypotheses must be their mean within this, m."""
 """Longest motion description kept, characters."""
 
 
@@ -54,6 +58,9 @@ class ObjectEvent:
     ``mechanism`` is one of :data:`MECHANISMS` or ``"displacement"``.
     ``release_interval`` ``(a, b)`` s after ``t_k`` (support loss) or None.
     ``displacements`` (5, 4) ``[dt, dx, dy, dz]`` rows for a displacement forecast, else None.
+    ``hypotheses`` (H, 5, 4): the displacement hypotheses whose mean ``displacements`` is, if
+    the predictor gave them (the occupancy then keeps their spread, as it keeps that of a
+    mechanism's release times), else None.
     """
 
     object_id: str
@@ -62,6 +69,7 @@ class ObjectEvent:
     release_interval: tuple[float, float] | None = None
     displacements: np.ndarray | None = None
     description: str = ""
+    hypotheses: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -191,12 +199,28 @@ def parse_displacements(value: Any, what: str) -> np.ndarray:
     return table
 
 
+def parse_hypotheses(value: Any, mean: np.ndarray, what: str) -> np.ndarray:
+    """1 … :data:`MAX_HYPOTHESES` displacement tables (each as :func:`parse_displacements`)
+    whose mean is ``mean`` (the answer's displacements) within :data:`MEAN_TOLERANCE`."""
+    if not isinstance(value, list | tuple) or not 1 <= len(value) <= MAX_HYPOTHESES:
+        raise SchemaError(f"{what}: hypotheses must be a list of 1 to {MAX_HYPOTHESES} tables")
+    tables = np.stack(
+        [parse_displacements(t, f"{what}: hypothesis {h}") for h, t in enumerate(value)]
+    )
+    gap = np.abs(tables.mean(axis=0)[:, 1:] - mean[:, 1:]).max()
+    if gap > MEAN_TOLERANCE:
+        raise SchemaError(f"{what}: displacements are {gap:.3f} m off the hypotheses' mean")
+    tables.setflags(write=False)
+    return tables
+
+
 def parse_object_event(raw: Any, *, known_ids: Sequence[str]) -> ObjectEvent:
     """Validate one object's answer (a decoded JSON object) into an :class:`ObjectEvent`.
 
     Accepted fields: ``id``, ``attachment_state``, and either ``evolution`` (a mechanism,
-    with ``release_interval_s``) or ``displacements`` (five rows); optional ``motion``
-    (description). Unknown fields are errors, so a malformed answer is never half-read.
+    with ``release_interval_s``) or ``displacements`` (five rows, optionally with the
+    ``hypotheses`` they are the mean of); optional ``motion`` (description). Unknown fields
+    are errors, so a malformed answer is never half-read.
     """
     if not isinstance(raw, Mapping):
         raise SchemaError(f"an object event must be a JSON object, got {type(raw).__name__}")
@@ -210,6 +234,7 @@ def parse_object_event(raw: Any, *, known_ids: Sequence[str]) -> ObjectEvent:
         "evolution",
         "release_interval_s",
         "displacements",
+        "hypotheses",
         "motion",
     }
     extra = set(raw) - allowed
@@ -228,7 +253,14 @@ def parse_object_event(raw: Any, *, known_ids: Sequence[str]) -> ObjectEvent:
         if "release_interval_s" in raw:
             raise SchemaError(f"{what}: a displacement forecast takes no release interval")
         table = parse_displacements(raw["displacements"], what)
-        return ObjectEvent(object_id, attachment, DISPLACEMENT, None, table, description)
+        hypotheses = None
+        if "hypotheses" in raw:
+            hypotheses = parse_hypotheses(raw["hypotheses"], table, what)
+        return ObjectEvent(
+            object_id, attachment, DISPLACEMENT, None, table, description, hypotheses
+        )
+    if "hypotheses" in raw:
+        raise SchemaError(f"{what}: only a displacement forecast takes hypotheses")
     mechanism = _choice(raw, "evolution", MECHANISMS, what)
     if "release_interval_s" not in raw:
         raise SchemaError(f"{what}: missing field 'release_interval_s' (null if none)")

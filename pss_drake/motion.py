@@ -18,8 +18,9 @@ Each object's event becomes one or more *hypotheses* (3-D trajectories over futu
   ``p(s) = c₀ + v₀ (s − s_r) − ½ g (s − s_r)² e_z``, until the centre reaches the floor at
   its half height; then at rest where it landed.
 - ``rest``: stays at its current centre.
-- ``displacement``: one hypothesis, piecewise linear through the current centre at ``s = 0``
-  and the five forecast knots (``s = 0.5 … 2.5``), held after the last knot.
+- ``displacement``: piecewise linear through the current centre at ``s = 0`` and the five
+  forecast knots (``s = 0.5 … 2.5``), held after the last knot; one hypothesis, or each of
+  the answer's ``hypotheses`` where it gives them (their mean is its displacements).
 
 Mechanism forecasts are evaluated at ``s = 0, 0.1, …, 8.0`` and displacement forecasts at
 ``s = 0, 0.5, …, 2.5`` (:func:`native_future_times`); :func:`forecast` also evaluates any
@@ -392,8 +393,9 @@ def forecast_object(
     if event.mechanism == DISPLACEMENT:
         if event.displacements is None:
             raise ForecastError(f"object {event.object_id}: displacement forecast has no rows")
-        trajectories = displacement_trajectory(center, event.displacements, s)
-        release = np.full(1, np.nan)
+        tables = [event.displacements] if event.hypotheses is None else event.hypotheses
+        trajectories = np.concatenate([displacement_trajectory(center, t, s) for t in tables])
+        release = np.full(len(tables), np.nan)
     else:
         release = release_times(event, config, age)
         falls = bool(np.any(np.isfinite(release)))

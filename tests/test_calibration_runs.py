@@ -2,6 +2,7 @@
 ``pss-drake calibrate`` pipeline end to end on a few real episodes."""
 
 import argparse
+import dataclasses
 import json
 import math
 
@@ -209,6 +210,7 @@ def test_saved_answers_give_back_the_records_and_their_classes():
             )
             if f.displacements is not None:
                 np.testing.assert_array_equal(e.displacements, f.displacements)
+            assert e.hypotheses is None and f.hypotheses is None
         for t, u in zip(got.tracks.tracks, want.tracks.tracks, strict=True):
             np.testing.assert_array_equal(t.centroids, u.centroids)
             np.testing.assert_array_equal(t.times, u.times)
@@ -217,6 +219,17 @@ def test_saved_answers_give_back_the_records_and_their_classes():
             trajectory_classes(back, inventory, INDEX, region=r),
             trajectory_classes(records, [BALL, BOX], INDEX, region=r),
         )
+    # An answer's displacement hypotheses are kept too.
+    first = records[0]
+    event = next(e for e in first.prediction.events if e.displacements is not None)
+    hypotheses = np.stack([event.displacements, event.displacements])
+    with_them = dataclasses.replace(event, hypotheses=hypotheses)
+    events = tuple(with_them if e is event else e for e in first.prediction.events)
+    record = dataclasses.replace(
+        first, prediction=dataclasses.replace(first.prediction, events=events)
+    )
+    (again,), _, _ = answers_from_json(answers_to_json([record], [BALL, BOX], region))
+    np.testing.assert_array_equal(again.prediction.event(event.object_id).hypotheses, hypotheses)
 
 
 def test_a_low_object_the_answer_keeps_up_is_uncoverable():

@@ -362,3 +362,35 @@ def test_extract_json_rejects_edge_cases(text):
 )
 def test_extract_json_accepts_one_value(text, value):
     assert extract_json(text) == value
+
+
+def test_displacement_hypotheses_are_checked_like_displacements():
+    from pss_drake.events import MAX_HYPOTHESES, parse_object_event
+
+    rows = [[dt, 0.1 * dt, 0.0, 0.0] for dt in DISPLACEMENT_DT]
+    base = {"id": "ball", "attachment_state": "uncertain", "displacements": rows}
+    ok = parse_object_event({**base, "hypotheses": [rows, rows]}, known_ids=ROUTE_IDS)
+    assert ok.hypotheses.shape == (2, 5, 4)
+    far = [[dt, 0.1 * dt + 0.5, 0.0, 0.0] for dt in DISPLACEMENT_DT]
+    fast = [[dt, 9.0 * dt, 0.0, 0.0] for dt in DISPLACEMENT_DT]
+    bad = [
+        ({**base, "hypotheses": [far]}, "mean"),  # not their mean
+        ({**base, "hypotheses": []}, "1 to"),
+        ({**base, "hypotheses": [rows] * (MAX_HYPOTHESES + 1)}, "1 to"),
+        ({**base, "hypotheses": [rows[:4]]}, "rows"),  # wrong grid
+        ({**base, "displacements": fast, "hypotheses": [fast]}, "speed"),
+        ({**base, "hypotheses": "[[0.5, 0, 0, 0]]"}, "list"),
+        (
+            {
+                "id": "ball",
+                "attachment_state": "secure",
+                "evolution": "rest",
+                "release_interval_s": None,
+                "hypotheses": [rows],
+            },
+            "only a displacement",
+        ),
+    ]
+    for raw, match in bad:
+        with pytest.raises(SchemaError, match=match):
+            parse_object_event(raw, known_ids=ROUTE_IDS)

@@ -381,3 +381,27 @@ def test_a_release_due_now_on_a_stale_track_may_have_happened_out_of_view():
         ObjectEvent("panel", "loose", "supported", (0.0, 3.0)), MotionConfig(past_releases=False)
     )
     assert off.release_times.shape == (17,) and not off.low[0]
+
+
+def test_displacement_hypotheses_give_the_mean_and_their_spread():
+    # An answer with the hypotheses its displacements are the mean of: the forecast keeps
+    # each as a trajectory, so the disk about the mean reaches the farthest (d_j), as with
+    # a mechanism's release times.
+    from pss_drake.events import parse_object_event
+
+    stays = [[dt, 0.0, 0.0, 0.0] for dt in (0.5, 1.0, 1.5, 2.0, 2.5)]
+    topples = [[dt, 0.4 * dt, 0.0, -0.2] for dt in (0.5, 1.0, 1.5, 2.0, 2.5)]
+    mean = [[dt, 0.2 * dt, 0.0, -0.1] for dt in (0.5, 1.0, 1.5, 2.0, 2.5)]
+    raw = {"id": "slab", "attachment_state": "uncertain", "displacements": mean}
+    box = SceneObject("slab", "slab", 0.2, shape="box", size=(0.24, 0.1, 1.1))
+    center = np.array([1.0, 0.7, 0.55])
+    tracks = Tracks(T_K, (_track("slab", center, extent=(0.24, 0.1, 1.1)),))
+    plain = parse_object_event(raw, known_ids=["slab"])
+    both = parse_object_event({**raw, "hypotheses": [stays, topples]}, known_ids=["slab"])
+    assert plain.hypotheses is None and both.hypotheses.shape == (2, 5, 4)
+    f_plain = forecast(EventPrediction(T_K, (plain,)), tracks, [box])[0]
+    f_both = forecast(EventPrediction(T_K, (both,)), tracks, [box])[0]
+    np.testing.assert_allclose(f_both.mean_xy, f_plain.mean_xy)  # the same mean
+    np.testing.assert_array_equal(f_plain.spread, 0.0)
+    np.testing.assert_allclose(f_both.spread, 0.2 * np.array([0.0, 0.5, 1.0, 1.5, 2.0, 2.5]))
+    assert f_both.n_hypotheses == 2 and np.isnan(f_both.release_times).all()

@@ -704,3 +704,20 @@ def test_objects_started_inside_each_other_are_pushed_apart_not_thrown():
     thrown, shoved = _ball_started_inside_a_block(separate=False)
     assert np.linalg.norm(thrown[-1, 1:3] - thrown[0, 1:3]) > 1.5
     assert np.abs(shoved[-1, 1]) > 0.2
+
+
+def test_the_world_model_can_give_the_hypotheses_its_answer_is_the_mean_of(predictor):
+    rollout = dataclasses.replace(RolloutConfig(), report_hypotheses=True)
+    req = _ball_into_block()
+    with_them = WorldModelPredictor(config=WorldModelConfig(rollout=rollout)).predict(req)
+    plain = predictor.predict(req)
+    assert with_them.valid, with_them.reason
+    for event in with_them.events:
+        same = plain.event(event.object_id)
+        assert same.hypotheses is None
+        assert event.hypotheses.shape == (RolloutConfig().n_hypotheses, 5, 4)
+        np.testing.assert_array_equal(event.displacements, same.displacements)
+        np.testing.assert_allclose(event.hypotheses.mean(axis=0), event.displacements, atol=1e-3)
+    # The hypotheses differ (masses, friction, speeds): the struck block's spread is real.
+    block = with_them.event("block").hypotheses
+    assert np.ptp(block[:, -1, 1]) > 0.01

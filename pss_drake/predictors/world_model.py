@@ -329,6 +329,12 @@ class RolloutConfig:
     only some topple the target, lets the robot walk up to the stack before the strike. So
     the shipped world model leaves the overlap to the solver until an answer carries its
     hypotheses' spread."""
+    report_hypotheses: bool = False
+    """Give each object's displacements with the hypotheses they are the mean of
+    (``hypotheses``), so that the occupancy keeps their spread ``d_j`` (off by default: the
+    shipped calibration was made with the mean alone). A mean carries none of the spread: at
+    ``t_k`` = 2 s of ``stack_08`` pose 0, 13 of 24 single-hypothesis rollouts toppled the
+    target by 0.4-1.3 m, and their mean moved it 4 cm."""
     separation_tolerance: float = 0.005
     """Penetration left to the contact solver, m (its soft contacts resolve this much gently)."""
     separation_passes: int = 20
@@ -930,10 +936,10 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
     steps = np.diff(np.concatenate([[0], knots]))
     radius = np.array([o.size[0] if o.shape == "sphere" else 0.0 for o in inventory])
     on_floor = (radius > 0) & (np.abs(centres[:, 2] - radius) <= cfg.snap_tolerance)
-    total = np.zeros((len(knots), n, 3))
+    each = np.zeros((cfg.n_hypotheses, len(knots), n, 3))
     trees = model.body_treeid[bodies]
     woken = ~at_rest  # an object awake at some point of some rollout
-    for _ in range(cfg.n_hypotheses):
+    for h in range(cfg.n_hypotheses):
         factor = np.exp(rng.normal(0.0, cfg.mass_log_sigma, size=n))
         model.body_mass[:] = mass0
         model.body_inertia[:] = inertia0
@@ -959,16 +965,17 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
             for chunk in np.diff(np.append(np.arange(0, nstep, mujoco.mjMINAWAKE), nstep)):
                 mujoco.mj_step(model, data, nstep=int(chunk))
                 woken |= data.tree_awake[trees].astype(bool)
-            total[k] += data.xpos[bodies] - origin
+            each[h, k] = data.xpos[bodies] - origin
     # A group is disturbed as a whole (it also wakes as one: _link_sleeping_groups).
     woken = np.isin(groups, groups[woken])
-    mean = total / cfg.n_hypotheses
-    if not np.all(np.isfinite(mean)):
+    mean = each.mean(axis=0)
+    if not np.all(np.isfinite(each)):
         raise PredictionFailure("the rollout diverged (non-finite positions)")
     dt = np.asarray(DISPLACEMENT_DT)
     states = np.where(woken | dropped, "uncertain", np.where(grounded, "grounded", "secure"))
-    return [
-        {
+    answers = []
+    for i, obj in enumerate(inventory):
+        answer = {
             "id": obj.object_id,
             # Secure (or grounded, debris on the floor): asleep through every rollout,
             # nothing reached it; uncertain: something did, or where it came to rest is
@@ -977,5 +984,10 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
             "displacements": np.column_stack([dt, mean[:, i]]).round(4).tolist(),
             "motion": f"mean of {cfg.n_hypotheses} MuJoCo rollouts",
         }
-        for i, obj in enumerate(inventory)
-    ]
+        if cfg.report_hypotheses:
+            answer["hypotheses"] = [
+                np.column_stack([dt, each[h, :, i]]).round(4).tolist()
+                for h in range(cfg.n_hypotheses)
+            ]
+        answers.append(answer)
+    return answers
