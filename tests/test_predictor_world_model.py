@@ -721,3 +721,20 @@ def test_the_world_model_can_give_the_hypotheses_its_answer_is_the_mean_of(predi
     # The hypotheses differ (masses, friction, speeds): the struck block's spread is real.
     block = with_them.event("block").hypotheses
     assert np.ptp(block[:, -1, 1]) > 0.01
+
+
+def test_the_first_hypothesis_can_be_the_unperturbed_one():
+    req = _ball_into_block()
+
+    def hypotheses(**changes):
+        rollout = dataclasses.replace(RolloutConfig(), report_hypotheses=True, **changes)
+        answer = WorldModelPredictor(config=WorldModelConfig(rollout=rollout)).predict(req)
+        assert answer.valid, answer.reason
+        return answer.event("block").hypotheses
+
+    perturbed = hypotheses()
+    nominal = hypotheses(nominal_hypothesis=True)
+    exact = hypotheses(mass_log_sigma=0.0, speed_sigma=0.0, heading_sigma=0.0, friction=(0.6, 0.6))
+    np.testing.assert_allclose(nominal[0], exact[0])  # inventory masses, mid friction, as measured
+    np.testing.assert_array_equal(nominal[1:], perturbed[1:])  # the others as drawn before
+    assert not np.allclose(nominal[0], perturbed[0])

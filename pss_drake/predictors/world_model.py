@@ -329,6 +329,13 @@ class RolloutConfig:
     only some topple the target, lets the robot walk up to the stack before the strike. So
     the shipped world model leaves the overlap to the solver until an answer carries its
     hypotheses' spread."""
+    nominal_hypothesis: bool = False
+    """Make the first hypothesis the unperturbed one (the inventory's masses, the middle of
+    the friction range, the measured speeds and headings); off by default. At ``t_k`` = 2 s
+    of ``stack_05`` pose 0 (the ball 2.3 m from the stack, rolling in at 1.37 m/s) the
+    unperturbed rollout topples the target (0.5-0.6 m in 2.5 s), while five of the six
+    perturbed ones, whose ball is turned by up to a few degrees and whose masses vary by
+    half, glance off the stack, and the answer keeps the target in place."""
     report_hypotheses: bool = False
     """Give each object's displacements with the hypotheses they are the mean of
     (``hypotheses``), so that the occupancy keeps their spread ``d_j`` (off by default: the
@@ -941,13 +948,17 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
     woken = ~at_rest  # an object awake at some point of some rollout
     for h in range(cfg.n_hypotheses):
         factor = np.exp(rng.normal(0.0, cfg.mass_log_sigma, size=n))
+        friction = rng.uniform(*cfg.friction)
+        speed = 1.0 + rng.normal(0.0, cfg.speed_sigma, size=n)
+        heading = rng.normal(0.0, cfg.heading_sigma, size=n)
+        if cfg.nominal_hypothesis and h == 0:  # drawn all the same: the others' draws stay
+            factor, friction = np.ones(n), 0.5 * sum(cfg.friction)
+            speed, heading = np.ones(n), np.zeros(n)
         model.body_mass[:] = mass0
         model.body_inertia[:] = inertia0
         model.body_mass[bodies] = mass0[bodies] * factor
         model.body_inertia[bodies] = inertia0[bodies] * factor[:, None]
-        model.geom_friction[:, 0] = rng.uniform(*cfg.friction)
-        speed = 1.0 + rng.normal(0.0, cfg.speed_sigma, size=n)
-        heading = rng.normal(0.0, cfg.heading_sigma, size=n)
+        model.geom_friction[:, 0] = friction
         c, s = np.cos(heading), np.sin(heading)
         v = velocities.copy()
         v[:, 0] = c * velocities[:, 0] - s * velocities[:, 1]
