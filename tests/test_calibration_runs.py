@@ -122,6 +122,8 @@ def test_object_truth_reads_body_centres_and_lowest_points():
 
 
 INDEX = IndexSet(("ball", "box", "absent"), np.array([1.0, 2.0, 3.0]), KNOTS, horizon=4.0)
+SAFE_RUN = {"first_hazard_contact_time": None}
+"""What a synthetic trajectory records of the robot's first hazard contact: none."""
 
 
 def _ball_and_box_records():
@@ -404,7 +406,7 @@ def test_resplit_coverage_is_the_rank_bound_on_average(tmp_path, capsys):
         shape = scenario_index_set(scenario).shape
         errors = rng.gamma(2.0, 0.2, size=shape)
         classes = np.zeros(shape[:2], dtype=np.int8)
-        meta = {"index": i, "scenario": scenario, "latencies": [0.01], "invalid": 0}
+        meta = {"index": i, "scenario": scenario, "latencies": [0.01], "invalid": 0, **SAFE_RUN}
         save_trajectory(tmp_path, errors, meta, classes)
     cal = calibration_from_runs(tmp_path, n_train=30, n_cal=60)
     held_out = held_out_scores(tmp_path, cal, range(90, 150))
@@ -463,6 +465,7 @@ def test_explain_names_the_trajectories_behind_sigma_rows_and_the_largest_scores
             "pose_index": i % 5,
             "latencies": [0.01],
             "invalid": 0,
+            **SAFE_RUN,
         }
         save_trajectory(tmp_path, errors, meta, classes)
     cal = calibration_from_runs(tmp_path, n_train=30, n_cal=60)
@@ -496,7 +499,7 @@ def test_explain_names_the_trajectories_behind_sigma_rows_and_the_largest_scores
     for i in range(90):
         scenario = scenarios[i % 3]
         shape = scenario_index_set(scenario).shape
-        meta = {"index": i, "scenario": scenario, "latencies": [0.01], "invalid": 0}
+        meta = {"index": i, "scenario": scenario, "latencies": [0.01], "invalid": 0, **SAFE_RUN}
         errors = rng.uniform(0.1, 0.3, size=shape)
         save_trajectory(other, errors, meta, np.zeros(shape[:2], dtype=np.int8))
     from pss_drake.conformal import CalibrationError
@@ -526,7 +529,7 @@ def test_coverage_in_the_closed_loop_that_uses_the_calibration(tmp_path, capsys)
     for i in range(90):
         scenario = ("ceiling", "stack", "dominoes")[i % 3]
         shape = scenario_index_set(scenario).shape
-        meta = {"index": i, "scenario": scenario, "latencies": [0.01], "invalid": 0}
+        meta = {"index": i, "scenario": scenario, "latencies": [0.01], "invalid": 0, **SAFE_RUN}
         classes = np.zeros(shape[:2], dtype=np.int8)
         save_trajectory(data, rng.gamma(2.0, 0.2, size=shape), meta, classes)
     cal_file = save_calibration(
