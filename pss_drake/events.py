@@ -40,11 +40,11 @@ MAX_SPEED = 8.0
 DT_TOLERANCE = 1e-6
 """Tolerance on the dt grid, s."""
 MAX_DESCRIPTION = 500
+"""Longest motion description kept, characters."""
 MAX_HYPOTHESES = 32
 """Most displacement hypotheses one object's answer may give."""
 MEAN_TOLERANCE = 0.01
 """The displacements of an answer with hypotheses must be their mean within this, m."""
-"""Longest motion description kept, characters."""
 
 
 class SchemaError(ValueError):

@@ -325,10 +325,11 @@ class RolloutConfig:
     moving and lost rows, 4.5 and 5.1 m). On, and recalibrated, the rows shrink (4.5 -> 3.9 m
     and 5.1 -> 4.3 m) but ``pss`` is hit in 11 stack configurations of the benchmark
     (``docs/experiments.md``, 2026-12-24): the thrown-out target had made the early answers'
-    disks wide, and without it the answer at ``t_k`` = 2 s, the mean of hypotheses of which
-    only some topple the target, lets the robot walk up to the stack before the strike. So
-    the shipped world model leaves the overlap to the solver until an answer carries its
-    hypotheses' spread."""
+    disks wide, and without it the answer at ``t_k`` = 2 s, a mean of rollouts whose
+    perturbed ball glances off the stack, lets the robot walk up to it before the strike.
+    With :attr:`report_hypotheses` and :attr:`nominal_hypothesis` too, and a calibration of
+    its own, ``pss`` was 150 / 150 safe and reached 91 / 120 hazardous goals but only 20 / 30
+    benign ones, so all three stay off."""
     nominal_hypothesis: bool = False
     """Make the first hypothesis the unperturbed one (the inventory's masses, the middle of
     the friction range, the measured speeds and headings); off by default. At ``t_k`` = 2 s
