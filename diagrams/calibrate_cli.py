@@ -271,19 +271,20 @@ def main(args: argparse.Namespace) -> int:
         **_latency_figures(args.dir, range(n_fit) if args.calibration is None else indices),
     }
     if args.coverage:
-        held_out = held_out_scores(args.dir, calibration, test, args.after_contact)
+        rule = args.after_contact or figures["after_contact"]  # default: as the file was made
+        held_out = held_out_scores(args.dir, calibration, test, rule)
         report = coverage_of_held_out(calibration, held_out)
-        figures["coverage_after_contact"] = args.after_contact or after_contact_of(calibration)
+        figures["coverage_after_contact"] = rule
         figures["coverage"] = {
             "overall": _coverage_dict(report.overall),
             **{k: _coverage_dict(v) for k, v in report.per_scenario.items()},
         }
         if args.resplits > 0:
-            if args.after_contact not in (None, after_contact_of(calibration)):
+            if rule != figures["after_contact"]:
                 raise SystemExit(
                     "pss-drake calibrate: --resplits pools the held-out scores with the"
                     " calibration's own, so they must be scored as it was made"
-                    f" ({after_contact_of(calibration)})"
+                    f" ({figures['after_contact']})"
                 )
             resplit = resplit_coverage(calibration, held_out, args.resplits)
             lo, hi = resplit.quantiles()
@@ -328,7 +329,6 @@ def main(args: argparse.Namespace) -> int:
     if args.coverage:
         if policy != DATA_POLICY:
             print(f"held-out trajectories run with {policy} and this calibration in the loop")
-        rule = figures["coverage_after_contact"]
         print(
             "coverage of every index entry"
             if rule == "scored"

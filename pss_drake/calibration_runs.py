@@ -159,11 +159,9 @@ def _record_dict(record: PredictionRecord) -> dict:
                     if e.displacements is None
                     else np.asarray(e.displacements, dtype=float).tolist(),
                     "description": e.description,
-                    **(
-                        {}
-                        if e.hypotheses is None
-                        else {"hypotheses": np.asarray(e.hypotheses, dtype=float).tolist()}
-                    ),
+                    "hypotheses": None
+                    if e.hypotheses is None
+                    else np.asarray(e.hypotheses, dtype=float).tolist(),
                 }
                 for e in p.events
             ],
