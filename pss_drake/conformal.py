@@ -94,26 +94,36 @@ The nodes next to a disk node carry real disks (:func:`~pss_drake.motion.disk_no
 interpolated disk only moves towards the parked centre while the object is high."""
 CALIBRATION_SCHEMA = "pss-drake-calibration"
 """The ``schema`` field of a calibration file."""
-CALIBRATION_VERSION = 6
+CALIBRATION_VERSION = 7
 """The version of the calibration file layout this code reads and writes (3: the event
 class ``doubtful``, and the ``quantile``: joint or per part; 4: the event class
-``grounded``; 5: the event class ``lost``; 6: the event class ``away``)."""
+``grounded``; 5: the event class ``lost``; 6: the event class ``away``; 7: the event class
+``unsettled``)."""
 _INF = "inf"
 """+∞ in a calibration file (JSON has no infinity)."""
 SHIPPED_CALIBRATION = "calibration.json"
 """The calibration the ``pss`` method uses, package data of :mod:`pss_drake.models`, made by
 ``pss-drake calibrate --out models/calibration.json``."""
-EVENT_CLASSES = ("still", "moving", "unseen", "doubtful", "grounded", "lost", "away")
+EVENT_CLASSES = (
+    "still",
+    "moving",
+    "unseen",
+    "doubtful",
+    "grounded",
+    "lost",
+    "away",
+    "unsettled",
+)
 """What an answer says of an object, and whether what it was made from accounts for it
 (:func:`event_class`, :func:`answer_class`); a class-split index set keeps one sigma row per
 object and class (:func:`class_key`)."""
 STILL_DISTANCE = 0.05
 """A displacement forecast that keeps the object within this of where it is says "still" [m]."""
-CLASS_RULES = 1
+CLASS_RULES = 2
 """Version of the rules :func:`answer_class` files answers by. Saved calibration
 trajectories record it with the answers they were made from, so a change of the rules
 (bump this) reclassifies them without running the episodes again
-(``pss-drake calibrate --reclassify``)."""
+(``pss-drake calibrate --reclassify``). 2: the class ``unsettled``."""
 LOST_AGE = 0.5
 """A displacement forecast of an object last seen moving more than this before ``t_k`` is
 ``"lost"`` [s] (the world model's carry-on, :attr:`~pss_drake.motion.MotionConfig.carry_on`)."""
@@ -449,6 +459,14 @@ def answer_class(
     of one calibration run, among them the training trajectory that set the panel's still
     row to 0.21 m, four times the error of a panel seen lying there).
 
+    A sure still (or grounded) displacement forecast of an object whose velocity the track
+    does not measure, while its last two samples lie more than :data:`STILL_DISTANCE` apart,
+    is ``"unsettled"``: it was seen moving, and how fast it moves now is unknown (the
+    tracker reports no velocity), so "at rest" is only assumed. The stack's target, toppled
+    and seen at 4.35 s and again at 4.90 s 0.16 m on, was answered secure and at rest at
+    5 s and then rolled 1.88 m: in the still row, that one answer gave every standing target
+    a 2.4 m disk, and the robot stopped short of every benign stack.
+
     A standing stack whose ball passes it answers still, a stack the ball strikes (in the
     rollout) doubtful. (A class for still answers of objects out of view was tried: with 30
     training trajectories per scenario it left the ceiling's fallen-panel row without
@@ -474,6 +492,8 @@ def answer_class(
         return "doubtful"
     if event.mechanism != DISPLACEMENT and not _velocity_measured(track, latest):
         return "doubtful"
+    if event.mechanism == DISPLACEMENT and _seen_moving_unmeasured(track, latest):
+        return "unsettled"
     if event.mechanism == DISPLACEMENT and event.attachment_state == "grounded":
         return "grounded"
     return "still"
@@ -486,6 +506,16 @@ def _velocity_measured(track, latest: int) -> bool:
         return False
     times = np.asarray(track.times, dtype=float)
     return bool(times[latest] - times[latest - 1] <= MEASURED_WINDOW + 1e-9)
+
+
+def _seen_moving_unmeasured(track, latest: int) -> bool:
+    """Whether ``track``'s velocity is not measured at its sample ``latest``
+    (:func:`_velocity_measured`) while its last two samples by then lie more than
+    :data:`STILL_DISTANCE` apart: the object was seen moving, and how fast is unknown."""
+    if latest < 1 or _velocity_measured(track, latest):
+        return False
+    centroids = np.asarray(track.centroids, dtype=float)
+    return bool(np.linalg.norm(centroids[latest] - centroids[latest - 1]) > STILL_DISTANCE)
 
 
 def _lost(track, t_k: float) -> bool:

@@ -723,6 +723,41 @@ def test_a_still_mechanism_answer_of_an_object_whose_velocity_is_not_measured_is
     )
 
 
+def test_a_still_forecast_of_an_object_seen_moving_whose_velocity_is_not_measured_is_unsettled():
+    """The stack's toppled target, seen at 4.35 s and again at 4.90 s 0.16 m on (the tracker
+    has no velocity for it), answered secure and at rest, then rolled 1.88 m."""
+    rest = np.zeros((5, 4))
+    rest[:, 0] = ROWS[:, 0]
+    target = _track("ball", (1.04, 0.15, 0.52), extent=(0.3, 0.3, 0.3))
+
+    def cls(state, times, step):
+        centroids = np.array([[1.04 - step, 0.15, 0.55], [1.04, 0.15, 0.52]])
+        track = dataclasses.replace(target, times=np.asarray(times), centroids=centroids)
+        event = ObjectEvent("ball", state, "displacement", None, rest)
+        return answer_class(EventPrediction(T_K, (event,)), Tracks(T_K, (track,)), "ball")
+
+    gap = (T_K - MEASURED_WINDOW - 0.05, T_K)
+    assert cls("secure", gap, 0.16) == "unsettled"
+    assert cls("grounded", gap, 0.16) == "unsettled"
+    # Not sure of it in the first place: doubtful, as before.
+    assert cls("uncertain", gap, 0.16) == "doubtful"
+    # The same gap, but the two samples agree (a standing object glimpsed again): still.
+    assert cls("secure", gap, 0.0) == "still"
+    assert cls("grounded", gap, 0.0) == "grounded"
+    # Samples close enough to measure the velocity: the forecast accounts for it.
+    near = (T_K - MEASURED_WINDOW + 0.05, T_K)
+    assert cls("secure", near, 0.16) == "still"
+    # A moving forecast stays moving.
+    track = dataclasses.replace(
+        target, times=np.asarray(gap), centroids=np.array([[0.88, 0.15, 0.55], [1.04, 0.15, 0.52]])
+    )
+    moving = EventPrediction(T_K, (ObjectEvent("ball", "secure", "displacement", None, ROWS),))
+    assert answer_class(moving, Tracks(T_K, (track,)), "ball") == "moving"
+    # A mechanism answer is doubtful, as the ceiling's panel is (its own rule).
+    fallen = EventPrediction(T_K, (ObjectEvent("ball", "grounded", "rest", None, None),))
+    assert answer_class(fallen, Tracks(T_K, (track,)), "ball") == "doubtful"
+
+
 def _aged(track, age):
     """``track`` with its samples ``age`` s older."""
     return dataclasses.replace(track, times=track.times - age, last_seen=track.last_seen - age)
@@ -838,7 +873,16 @@ def test_split_by_class_files_each_entry_under_its_answer_class():
 def test_a_class_split_calibration_looks_sigma_up_under_the_answer_class():
     keys = class_keys(("panel", "ball"))
     assert keys == tuple(f"{o}@{c}" for o in ("panel", "ball") for c in EVENT_CLASSES)
-    assert EVENT_CLASSES == ("still", "moving", "unseen", "doubtful", "grounded", "lost", "away")
+    assert EVENT_CLASSES == (
+        "still",
+        "moving",
+        "unseen",
+        "doubtful",
+        "grounded",
+        "lost",
+        "away",
+        "unsettled",
+    )
     row = {c: keys.index(f"ball@{c}") for c in EVENT_CLASSES}
     cal = _calibration(object_ids=keys)
     assert cal.index_set.class_split and not _calibration().index_set.class_split
