@@ -100,7 +100,7 @@ AFTER_CONTACT = ("scored", "censored")
 """What the scores do with the entries after the robot's first contact with a hazard
 (:func:`censor_after_contact`): ``"scored"`` keeps every entry of the index set;
 ``"censored"`` leaves out those whose future time lies after the contact."""
-AFTER_CONTACT_DEFAULT = "scored"
+AFTER_CONTACT_DEFAULT = "censored"
 """How ``pss-drake calibrate`` treats them unless told."""
 MIN_SUPPORT = 0
 """By default only a sigma row without any training entry takes its event class's sigma: the

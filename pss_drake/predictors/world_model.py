@@ -312,7 +312,7 @@ class RolloutConfig:
     height (a box on its largest face, or near it; a sphere on the floor) has nothing left
     to fall: asleep through every rollout it is answered ``grounded``, not ``secure``, m. A
     standing domino or a block on a stack still holds its fall; debris does not."""
-    separate: bool = False
+    separate: bool = True
     """Push apart rebuilt objects that start interpenetrating by more than
     ``separation_tolerance`` before the rollouts (:func:`_separate`); off by default. Tracks
     are sampled at different times, carried on, and started back along their velocities
@@ -330,14 +330,14 @@ class RolloutConfig:
     With :attr:`report_hypotheses` and :attr:`nominal_hypothesis` too, and a calibration of
     its own, ``pss`` was 150 / 150 safe and reached 91 / 120 hazardous goals but only 20 / 30
     benign ones, so all three stay off."""
-    nominal_hypothesis: bool = False
+    nominal_hypothesis: bool = True
     """Make the first hypothesis the unperturbed one (the inventory's masses, the middle of
     the friction range, the measured speeds and headings); off by default. At ``t_k`` = 2 s
     of ``stack_05`` pose 0 (the ball 2.3 m from the stack, rolling in at 1.37 m/s) the
     unperturbed rollout topples the target (0.5-0.6 m in 2.5 s), while five of the six
     perturbed ones, whose ball is turned by up to a few degrees and whose masses vary by
     half, glance off the stack, and the answer keeps the target in place."""
-    report_hypotheses: bool = False
+    report_hypotheses: bool = True
     """Give each object's displacements with the hypotheses they are the mean of
     (``hypotheses``), so that the occupancy keeps their spread ``d_j`` (off by default: the
     shipped calibration was made with the mean alone). A mean carries none of the spread: at
