@@ -706,11 +706,12 @@ def test_objects_started_inside_each_other_are_pushed_apart_not_thrown():
     assert np.abs(shoved[-1, 1]) > 0.2
 
 
-def test_the_world_model_can_give_the_hypotheses_its_answer_is_the_mean_of(predictor):
+def test_the_world_model_can_give_the_hypotheses_its_answer_is_the_mean_of():
     rollout = dataclasses.replace(RolloutConfig(), report_hypotheses=True)
     req = _ball_into_block()
     with_them = WorldModelPredictor(config=WorldModelConfig(rollout=rollout)).predict(req)
-    plain = predictor.predict(req)
+    mean_only = dataclasses.replace(rollout, report_hypotheses=False)
+    plain = WorldModelPredictor(config=WorldModelConfig(rollout=mean_only)).predict(req)
     assert with_them.valid, with_them.reason
     for event in with_them.events:
         same = plain.event(event.object_id)
@@ -732,9 +733,15 @@ def test_the_first_hypothesis_can_be_the_unperturbed_one():
         assert answer.valid, answer.reason
         return answer.event("block").hypotheses
 
-    perturbed = hypotheses()
+    perturbed = hypotheses(nominal_hypothesis=False)
     nominal = hypotheses(nominal_hypothesis=True)
-    exact = hypotheses(mass_log_sigma=0.0, speed_sigma=0.0, heading_sigma=0.0, friction=(0.6, 0.6))
+    exact = hypotheses(
+        nominal_hypothesis=False,
+        mass_log_sigma=0.0,
+        speed_sigma=0.0,
+        heading_sigma=0.0,
+        friction=(0.6, 0.6),
+    )
     np.testing.assert_allclose(nominal[0], exact[0])  # inventory masses, mid friction, as measured
     np.testing.assert_array_equal(nominal[1:], perturbed[1:])  # the others as drawn before
     assert not np.allclose(nominal[0], perturbed[0])

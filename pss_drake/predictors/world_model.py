@@ -314,7 +314,7 @@ class RolloutConfig:
     standing domino or a block on a stack still holds its fall; debris does not."""
     separate: bool = True
     """Push apart rebuilt objects that start interpenetrating by more than
-    ``separation_tolerance`` before the rollouts (:func:`_separate`); off by default. Tracks
+    ``separation_tolerance`` before the rollouts (:func:`_separate`). Tracks
     are sampled at different times, carried on, and started back along their velocities
     (:func:`_lagged_start`), so two rebuilt objects may start inside each other, and MuJoCo's
     contact solver then throws them apart: at ``t_k`` = 4 s of calibration trajectory 85 the
@@ -322,25 +322,25 @@ class RolloutConfig:
     slide, left at 4.6 m/s in all six hypotheses (11 m in 2.5 s). Of the 4108 object answers
     of the 60 stack training trajectories, 69 moved an object more than 1 m/s faster than
     anything was measured moving, and they set the widest stack sigma rows (the target's
-    moving and lost rows, 4.5 and 5.1 m). On, and recalibrated, the rows shrink (4.5 -> 3.9 m
-    and 5.1 -> 4.3 m) but ``pss`` is hit in 11 stack configurations of the benchmark
-    (``docs/experiments.md``, 2026-12-24): the thrown-out target had made the early answers'
-    disks wide, and without it the answer at ``t_k`` = 2 s, a mean of rollouts whose
-    perturbed ball glances off the stack, lets the robot walk up to it before the strike.
-    With :attr:`report_hypotheses` and :attr:`nominal_hypothesis` too, and a calibration of
-    its own, ``pss`` was 150 / 150 safe and reached 91 / 120 hazardous goals but only 20 / 30
-    benign ones, so all three stay off."""
+    moving and lost rows, 4.5 and 5.1 m). On alone, and recalibrated, the rows shrink
+    (4.5 -> 3.9 m and 5.1 -> 4.3 m) but ``pss`` is hit in 11 stack configurations of the
+    benchmark (``docs/experiments.md``, 2026-12-24): the thrown-out target had made the early
+    answers' disks wide, and without it the answer at ``t_k`` = 2 s, a mean of rollouts
+    whose perturbed ball glances off the stack, lets the robot walk up to it before the
+    strike. So it goes with :attr:`report_hypotheses` and :attr:`nominal_hypothesis`, which
+    keep that strike in the occupancy; the three are on together in the shipped world model
+    and calibration (turn one off and the shipped calibration no longer fits the answers)."""
     nominal_hypothesis: bool = True
     """Make the first hypothesis the unperturbed one (the inventory's masses, the middle of
-    the friction range, the measured speeds and headings); off by default. At ``t_k`` = 2 s
+    the friction range, the measured speeds and headings). At ``t_k`` = 2 s
     of ``stack_05`` pose 0 (the ball 2.3 m from the stack, rolling in at 1.37 m/s) the
     unperturbed rollout topples the target (0.5-0.6 m in 2.5 s), while five of the six
     perturbed ones, whose ball is turned by up to a few degrees and whose masses vary by
-    half, glance off the stack, and the answer keeps the target in place."""
+    half, glance off the stack, and a mean of them keeps the target in place."""
     report_hypotheses: bool = True
     """Give each object's displacements with the hypotheses they are the mean of
-    (``hypotheses``), so that the occupancy keeps their spread ``d_j`` (off by default: the
-    shipped calibration was made with the mean alone). A mean carries none of the spread: at
+    (``hypotheses``), so that the occupancy keeps their spread ``d_j``. A mean carries none
+    of the spread: at
     ``t_k`` = 2 s of ``stack_08`` pose 0, 13 of 24 single-hypothesis rollouts toppled the
     target by 0.4-1.3 m, and their mean moved it 4 cm."""
     separation_tolerance: float = 0.005
