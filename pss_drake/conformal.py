@@ -119,11 +119,12 @@ EVENT_CLASSES = (
 object and class (:func:`class_key`)."""
 STILL_DISTANCE = 0.05
 """A displacement forecast that keeps the object within this of where it is says "still" [m]."""
-CLASS_RULES = 2
+CLASS_RULES = 3
 """Version of the rules :func:`answer_class` files answers by. Saved calibration
 trajectories record it with the answers they were made from, so a change of the rules
 (bump this) reclassifies them without running the episodes again
-(``pss-drake calibrate --reclassify``). 2: the class ``unsettled``."""
+(``pss-drake calibrate --reclassify``). 2: the class ``unsettled``; 3: its distance in
+the plane."""
 LOST_AGE = 0.5
 """A displacement forecast of an object last seen moving more than this before ``t_k`` is
 ``"lost"`` [s] (the world model's carry-on, :attr:`~pss_drake.motion.MotionConfig.carry_on`)."""
@@ -460,8 +461,8 @@ def answer_class(
     row to 0.21 m, four times the error of a panel seen lying there).
 
     A sure still (or grounded) displacement forecast of an object whose velocity the track
-    does not measure, while its last two samples lie more than :data:`STILL_DISTANCE` apart,
-    is ``"unsettled"``: it was seen moving, and how fast it moves now is unknown (the
+    does not measure, while its last two samples lie more than :data:`STILL_DISTANCE` apart
+    in the plane, is ``"unsettled"``: it was seen moving, and how fast it moves now is unknown (the
     tracker reports no velocity), so "at rest" is only assumed. The stack's target, toppled
     and seen at 4.35 s and again at 4.90 s 0.16 m on, was answered secure and at rest at
     5 s and then rolled 1.88 m: in the still row, that one answer gave every standing target
@@ -512,11 +513,14 @@ def _velocity_measured(track, latest: int) -> bool:
 def _seen_moving_unmeasured(track, latest: int) -> bool:
     """Whether ``track``'s velocity is not measured at its sample ``latest``
     (:func:`_velocity_measured`) while its last two samples by then lie more than
-    :data:`STILL_DISTANCE` apart: the object was seen moving, and how fast is unknown."""
+    :data:`STILL_DISTANCE` apart in the plane: the object was seen moving, and how fast is
+    unknown. In the plane, as a still forecast is judged: a partial view biases the centroid
+    mostly upward (a standing target glimpsed after a gap sat 0.07 m from its previous sample
+    in 3-D, 0.03 m in the plane)."""
     if latest < 1 or _velocity_measured(track, latest):
         return False
-    centroids = np.asarray(track.centroids, dtype=float)
-    return bool(np.linalg.norm(centroids[latest] - centroids[latest - 1]) > STILL_DISTANCE)
+    planar = np.asarray(track.centroids, dtype=float)[:, :2]
+    return bool(np.linalg.norm(planar[latest] - planar[latest - 1]) > STILL_DISTANCE)
 
 
 def _lost(track, t_k: float) -> bool:

@@ -731,7 +731,7 @@ def test_a_still_forecast_of_an_object_seen_moving_whose_velocity_is_not_measure
     target = _track("ball", (1.04, 0.15, 0.52), extent=(0.3, 0.3, 0.3))
 
     def cls(state, times, step):
-        centroids = np.array([[1.04 - step, 0.15, 0.55], [1.04, 0.15, 0.52]])
+        centroids = np.array([[1.04 - step, 0.15, 0.59], [1.04, 0.15, 0.52]])
         track = dataclasses.replace(target, times=np.asarray(times), centroids=centroids)
         event = ObjectEvent("ball", state, "displacement", None, rest)
         return answer_class(EventPrediction(T_K, (event,)), Tracks(T_K, (track,)), "ball")
@@ -741,7 +741,8 @@ def test_a_still_forecast_of_an_object_seen_moving_whose_velocity_is_not_measure
     assert cls("grounded", gap, 0.16) == "unsettled"
     # Not sure of it in the first place: doubtful, as before.
     assert cls("uncertain", gap, 0.16) == "doubtful"
-    # The same gap, but the two samples agree (a standing object glimpsed again): still.
+    # The same gap, but the two samples agree in the plane (a standing object glimpsed
+    # again, 7 cm lower, as a partial view shifts its centroid): still.
     assert cls("secure", gap, 0.0) == "still"
     assert cls("grounded", gap, 0.0) == "grounded"
     # Samples close enough to measure the velocity: the forecast accounts for it.
