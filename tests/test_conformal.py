@@ -874,16 +874,8 @@ def test_split_by_class_files_each_entry_under_its_answer_class():
 def test_a_class_split_calibration_looks_sigma_up_under_the_answer_class():
     keys = class_keys(("panel", "ball"))
     assert keys == tuple(f"{o}@{c}" for o in ("panel", "ball") for c in EVENT_CLASSES)
-    assert EVENT_CLASSES == (
-        "still",
-        "moving",
-        "unseen",
-        "doubtful",
-        "grounded",
-        "lost",
-        "away",
-        "unsettled",
-    )
+    # Saved trajectories keep classes as indices into EVENT_CLASSES: a new class is appended.
+    assert " ".join(EVENT_CLASSES) == "still moving unseen doubtful grounded lost away unsettled"
     row = {c: keys.index(f"ball@{c}") for c in EVENT_CLASSES}
     cal = _calibration(object_ids=keys)
     assert cal.index_set.class_split and not _calibration().index_set.class_split
