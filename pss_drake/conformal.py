@@ -462,12 +462,12 @@ def answer_class(
 
     A sure still (or grounded) displacement forecast of an object whose velocity the track
     does not measure, while its last two samples lie more than :data:`STILL_DISTANCE` apart
-    in the plane, is ``"unsettled"``: it was seen moving, and how fast it moves now is unknown (the
-    tracker reports no velocity), so "at rest" is only assumed. The stack's target, toppled
-    and seen at 4.35 s and again at 4.90 s 0.16 m on, was answered secure and at rest at
-    5 s and then rolled 1.88 m: in the still row, that one answer gave every standing target
-    a 2.4 m disk, and ``pss`` stopped short of every benign stack (candidate E of
-    ``docs/experiments.md``; with the class, the target's still row is at the floor).
+    in the plane, is ``"unsettled"``: it was seen moving, and how fast it moves now is
+    unknown (the tracker reports no velocity), so "at rest" is only assumed. The stack's
+    target, toppled and seen at 4.35 s and again at 4.90 s 0.16 m on, was answered secure
+    and at rest at 5 s and then rolled 1.88 m: in the still row, that one answer gave every
+    standing target a 2.4 m disk, and ``pss`` stopped short of every benign stack (candidate
+    E of ``docs/experiments.md``; with the class, the target's still row is at the floor).
 
     A standing stack whose ball passes it answers still, a stack the ball strikes (in the
     rollout) doubtful. (A class for still answers of objects out of view was tried: with 30
