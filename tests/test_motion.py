@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pss_drake.events import EventPrediction, ObjectEvent, ObjectTrack, Tracks
+from pss_drake.events import DISPLACEMENT_DT, EventPrediction, ObjectEvent, ObjectTrack, Tracks
 from pss_drake.motion import (
     GRAVITY,
     ForecastError,
@@ -389,9 +389,9 @@ def test_displacement_hypotheses_give_the_mean_and_their_spread():
     # a mechanism's release times.
     from pss_drake.events import parse_object_event
 
-    stays = [[dt, 0.0, 0.0, 0.0] for dt in (0.5, 1.0, 1.5, 2.0, 2.5)]
-    topples = [[dt, 0.4 * dt, 0.0, -0.2] for dt in (0.5, 1.0, 1.5, 2.0, 2.5)]
-    mean = [[dt, 0.2 * dt, 0.0, -0.1] for dt in (0.5, 1.0, 1.5, 2.0, 2.5)]
+    stays = [[dt, 0.0, 0.0, 0.0] for dt in DISPLACEMENT_DT]
+    topples = [[dt, 0.4 * dt, 0.0, -0.2] for dt in DISPLACEMENT_DT]
+    mean = [[dt, 0.2 * dt, 0.0, -0.1] for dt in DISPLACEMENT_DT]
     raw = {"id": "slab", "attachment_state": "uncertain", "displacements": mean}
     box = SceneObject("slab", "slab", 0.2, shape="box", size=(0.24, 0.1, 1.1))
     center = np.array([1.0, 0.7, 0.55])
