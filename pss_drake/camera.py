@@ -42,7 +42,7 @@ from pss_drake.scenarios.base import SceneObject
 NO_OBJECT = -1
 """Segmentation label of pixels that show no object of the inventory."""
 CAMERA_PERIOD = 0.05
-"""RGB-D frame period, s (20 Hz, DESIGN.md)."""
+"""RGB-D frame period, s (20 Hz)."""
 _GEOM = int(mujoco.mjtObj.mjOBJ_GEOM)
 """Object type of a geom in MuJoCo's segmentation (an int: comparing an array with the enum
 falls back to Python, ~10 ms a frame)."""
@@ -68,9 +68,8 @@ class CameraMount:
     40 deg below the horizon (the floor from ~0.4 m ahead of the camera, ~0.7 m ahead of the
     trunk) to 70 deg above it: a panel 2 m up across the route stays in view until it is
     ~0.6 m ahead. The floor must be seen that close: a robot braked in front of a fallen
-    fixture stops ~1 m from its centre, and with the earlier 25 deg / 100 deg (floor from
-    ~0.95 m ahead of the trunk) the debris lay in the blind spot, its track left at a
-    mid-fall sample ~0.6 m off.
+    fixture stops ~1 m from its centre, and a floor seen only from ~1 m ahead of the trunk
+    leaves the debris in the blind spot, its track at a mid-fall sample.
     """
 
     body: str = TRUNK
@@ -93,10 +92,10 @@ class CameraMount:
 class CameraConfig:
     """The head camera's image and optics.
 
-    Default: 160 x 120 pixels (DESIGN.md), 110 deg vertical field of view (124 deg
-    horizontal; focal length 42.0 px: an object 1 m ahead at the camera's height is in view
-    out to |y| ~ 1.9 m), 20 Hz, clipping planes at 0.05 m and 20 m (the scenes are under
-    10 m across).
+    Default: 160 x 120 pixels, 110 deg vertical field of view (124 deg horizontal; focal
+    length 42.0 px: an object 1 m ahead at the camera's height is in view out to
+    |y| ~ 1.9 m), 20 Hz, clipping planes at 0.05 m and 20 m (the scenes are under 10 m
+    across).
 
     Render-only economies (the copy of the model the camera draws, never the simulated one):
     ``hide_robot`` leaves out the geoms of the robot carrying the camera (from the default

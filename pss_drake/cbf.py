@@ -17,9 +17,9 @@ set.
 Constraint grid: the occupancy's time nodes together with ``t_k``, each interval subdivided
 evenly to spacing ≤ 0.15 s. The nodes are fixed in absolute time (they do not move with ``t``),
 so the identity above is exact; at each tick the nodes with ``τ > t`` are used. Between
-nodes nothing is enforced: the margin ε absorbs the dip of the clearance between two nodes (in
-the closed-loop test, objects ≤ 1.5 m/s, at most 1.2 mm of the 5 cm were used). For constant
-(current-geometry) occupancy refreshed every tick the nodes are ``t + j·spacing``.
+nodes nothing is enforced: the margin ε absorbs the dip of the clearance between two nodes (for
+objects up to 1.5 m/s, at most ~1.2 mm of its 5 cm). For constant (current-geometry) occupancy
+refreshed every tick the nodes are ``t + j·spacing``.
 
 Terminal margin ``h_S`` at ``t_f`` (the last node), certifying a safe continuation under
 ``π_b``. The brake ends at rest, so after ``t_f`` the robot only completes its stop. Two rows:
@@ -70,7 +70,7 @@ ROW_DISK = 4
 
 @dataclass(frozen=True)
 class FilterConfig:
-    """Safety filter settings; defaults are the paper's values (DESIGN.md, REFERENCE.md)."""
+    """Safety filter settings; defaults are the paper's values."""
 
     backup: BackupConfig = BackupConfig()
     """Brake backup, k_b = 2.5 s⁻¹ and a_max = 2.0 m/s² per axis (paper)."""
@@ -89,7 +89,7 @@ class FilterConfig:
     terminal_speed: float = 0.12
     """Terminal speed bound v_S [m/s] (authors' terminal set |v_b(T)| ≤ 0.12 m/s)."""
     backup_horizon: float = 8.0
-    """Horizon for constant (current-geometry) occupancy [s] (REFERENCE: 8 s ceiling,
+    """Horizon for constant (current-geometry) occupancy [s] (the authors': 8 s ceiling,
     2.5 s routes); used by callers of :func:`~pss_drake.occupancy.constant_occupancy`."""
     min_lookahead: float = 1e-6
     """Nodes closer than this to the current time are dropped [s]: there ``A → 0``."""
@@ -100,12 +100,9 @@ class FilterConfig:
     to safety at rate α|h|). The paper's filter (False) has no input that meets
     ``ḣ ≥ −α h > 0`` at standstill (the brake's stopping point does not depend on the input
     there), so a robot that a prediction update left inside the disk of a block that then
-    came to rest beside it braked and stood there to the horizon; held, it may step out,
+    came to rest beside it brakes and stands there to the horizon; held, it may step out,
     sideways or back, but not deeper. Rows of moving disks, and rows with ``h ≥ 0``, are
-    unchanged: inside a disk that moves the robot still brakes. (Holding every violated row
-    was tried, in a pilot with two tracker changes since reverted: the stack's robot then
-    walked on inside the 6.6 m disk of the target knocked off the stack, and the target
-    rolled into it in 4 of 50 configurations.)"""
+    unchanged: inside a disk that moves the robot still brakes (see docs/experiments.md)."""
     hocbf: HocbfConfig = HocbfConfig()
     """Static obstacle / Plain CBF HOCBF gains (α₁ = k_b, α₂ = 3)."""
     qp: QpConfig = field(default_factory=QpConfig)

@@ -227,7 +227,7 @@ def standing_qpos(
 
 
 FALL_HEIGHT = 0.18
-"""A trunk below this height, m, counts as a fall (issue 2's benchmark definition)."""
+"""A trunk below this height, m, counts as a fall (the benchmark's definition)."""
 FALL_TILT = np.radians(60.0)
 """A trunk tilted past this angle from upright, rad, counts as a fall."""
 

@@ -10,10 +10,10 @@ Each object's event becomes one or more *hypotheses* (3-D trajectories over futu
 - ``free_fall``: released now (``s = 0``).
 - *released out of view*: an interval that starts now (``a = 0``) or a free fall, on a track
   whose latest sample is ``A`` s older than ``t_k``, also gets :attr:`MotionConfig.n_release`
-  release times evenly spaced in ``[−A, 0)`` (:attr:`MotionConfig.past_releases`): nothing
-  seen since rules out that the object let go while out of view (or behind a cut-off,
-  unaccepted view), and such a hypothesis is already down, or on its way, at ``s = 0``. An
-  answer that the object is about to fall is then never one that it is still up.
+  release times evenly spaced in ``[−A, 0)``: nothing seen since rules out that the object
+  let go while out of view (or behind a cut-off, unaccepted view), and such a hypothesis is
+  already down, or on its way, at ``s = 0``. An answer that the object is about to fall is
+  then never one that it is still up.
 - after a release: ballistic flight from the current centre with the measured velocity,
   ``p(s) = c₀ + v₀ (s − s_r) − ½ g (s − s_r)² e_z``, until the centre reaches the floor at
   its half height; then at rest where it landed.
@@ -40,15 +40,14 @@ mechanism forecasts (the measured centre lags a frame or two and a tilted panel'
 leads its centre down); :func:`disk_nodes` turns that into the nodes that carry a disk (see
 there for why neighbours are included). A displacement forecast carries no reliable height
 (the mean of rollouts understates a fall that only some of them show), so its object is in
-the plane at every node (:attr:`MotionConfig.displacement_in_plane`).
+the plane at every node.
 
 *Where the object is at t_k* (:func:`reference_centre`): its latest tracked centre, which may
 be older than ``t_k`` (the camera-tracker pipeline lags a frame or two; an object out of view
 keeps its last sample), carried on at the measured planar velocity for up to
 :attr:`MotionConfig.carry_on` s, or until it lands if it was seen falling
-(:attr:`MotionConfig.land_speed`) (optionally, a sphere rolling on the floor for as long as it
-has been out of view, :attr:`MotionConfig.roll_on`); an object not seen yet is where the
-inventory placed it. Every backend's answer is relative to this centre.
+(:attr:`MotionConfig.land_speed`); an object not seen yet is where the inventory placed
+it. Every backend's answer is relative to this centre.
 """
 
 from __future__ import annotations
@@ -71,11 +70,11 @@ from pss_drake.scenarios.base import ADMIT_HEIGHT, SceneObject
 GRAVITY = 9.81
 """Gravitational acceleration [m/s²] (the paper's ballistic model)."""
 FORECAST_HORIZON = 8.0
-"""Mechanism forecasts run 0 … 8 s after the observation (REFERENCE: ceiling query)."""
+"""Mechanism forecasts run 0 … 8 s after the observation (the authors' ceiling query)."""
 FORECAST_DT = 0.1
-"""Node spacing of mechanism forecasts [s] (REFERENCE)."""
+"""Node spacing of mechanism forecasts [s] (authors)."""
 N_RELEASE = 17
-"""Release-time hypotheses evenly spaced in a release interval (REFERENCE)."""
+"""Release-time hypotheses evenly spaced in a release interval (authors)."""
 TIME_DECIMALS = 9
 """Future times are rounded to this many decimals when grids are merged (1 ns)."""
 _SAME_TIME = 1e-6
@@ -109,24 +108,14 @@ class MotionConfig:
     low_margin: float = 0.5
     """Mechanism forecasts count an object as low from ``low_height`` plus this [m]: a
     falling panel reaches the plane ~0.1 s sooner than its lagging measured centre says."""
-    displacement_in_plane: bool = True
-    """A displaced object occupies the plane at every node (see the module docstring)."""
     carry_on: float = 0.5
     """A stale centre is carried on at its planar velocity for up to this long [s]."""
-    land_speed: float | None = 0.5
+    land_speed: float = 0.5
     """... but a box or sphere last seen falling faster than this [m/s] is carried on only
     until it would reach the floor, at its lowest resting height, under gravity
     (:func:`landing_time`): its planar velocity is that of a topple or a fall, which ends
-    when it lands (None: always the whole carry). Replayed on the stack and chain pilots, the
-    whole carry put fallen blocks and a slab 0.7-0.9 m past where they came to rest, the
-    latest sample 0.1-0.25 m."""
-    roll_on: bool = False
-    """A sphere on the floor is carried on for its whole time out of view (off by default: a
-    velocity fitted as a ball bounces off a stack is no guide for seconds)."""
-    floor_tolerance: float = 0.05
-    """A sphere whose centre is within this of its radius above the floor is on it [m]."""
-    past_releases: bool = True
-    """Releases since the track's latest sample are hypotheses too (module docstring)."""
+    when it lands (carried on the whole time, a fallen block would be put well past where it
+    came to rest)."""
 
     def __post_init__(self) -> None:
         if not (self.dt > 0.0 and self.horizon >= self.dt):
@@ -185,11 +174,10 @@ def release_times(
     event: ObjectEvent, config: MotionConfig = MotionConfig(), age: float = 0.0
 ) -> np.ndarray:
     """Release-time hypotheses (n_h,), s after ``t_k``; ``inf`` where it never releases.
-    ``age``: how much older than ``t_k`` the track's latest sample is [s]; with
-    :attr:`MotionConfig.past_releases`, a release that may be happening now may also have
-    happened since (module docstring): negative times."""
+    ``age``: how much older than ``t_k`` the track's latest sample is [s]; a release that
+    may be happening now may also have happened since (module docstring): negative times."""
     past = np.zeros(0)
-    if config.past_releases and age > 0.0:
+    if age > 0.0:
         past = np.linspace(-float(age), 0.0, config.n_release, endpoint=False)
     if event.mechanism == "free_fall":
         return np.concatenate([past, np.zeros(1)])
@@ -351,10 +339,10 @@ def reference_centre(
     config: MotionConfig = MotionConfig(),
 ) -> np.ndarray | None:
     """Where the object is taken to be at ``t_k`` (3,): :func:`centre_at` carried on at the
-    track's planar velocity for ``min(age, carry_on)`` s, or the whole age for a sphere on the
-    floor with ``roll_on`` (see the module docstring); an object never seen is where the
-    inventory placed it (:attr:`~pss_drake.scenarios.base.SceneObject.placed`). None as
-    :func:`centre_at` otherwise."""
+    track's planar velocity for ``min(age, carry_on)`` s, less for one seen falling (see the
+    module docstring); an object never seen is where the inventory placed it
+    (:attr:`~pss_drake.scenarios.base.SceneObject.placed`). None as :func:`centre_at`
+    otherwise."""
     center = centre_at(track, t_k, config.max_track_age)
     if center is None:
         if np.asarray(track.times).size == 0 and obj is not None and obj.placed is not None:
@@ -365,12 +353,8 @@ def reference_centre(
     if age == 0.0 or velocity.shape != (3,) or not np.all(np.isfinite(velocity)):
         return center
     carried = min(age, config.carry_on)
-    if obj is not None and config.land_speed is not None and velocity[2] < -config.land_speed:
+    if obj is not None and velocity[2] < -config.land_speed:
         carried = min(carried, landing_time(center[2], velocity[2], obj, config))
-    if config.roll_on and obj is not None and obj.shape == "sphere" and len(obj.size) >= 1:
-        radius = float(obj.size[0])
-        if abs(center[2] - config.floor_height - radius) <= config.floor_tolerance:
-            carried = age
     center[:2] += velocity[:2] * carried
     return center
 
@@ -411,7 +395,7 @@ def forecast_object(
             gravity=config.gravity,
         )
     mean, spread = enclose(trajectories)
-    if event.mechanism == DISPLACEMENT and config.displacement_in_plane:
+    if event.mechanism == DISPLACEMENT:
         low = np.ones(s.shape, dtype=bool)
     else:
         threshold = config.low_height + config.low_margin

@@ -1,7 +1,7 @@
 """Nominal goal-directed controller and the acceleration integrator.
 
 The nominal input is a planar acceleration toward a velocity reference that points at the goal
-at a set speed, slowing down near the goal (DESIGN.md):
+at a set speed, slowing down near the goal:
 
     v_ref = v_set · min(1, ‖goal − p‖ / r_slow) · (goal − p)/‖goal − p‖,
     u_nom = clip(k_v (v_ref − v_cmd), ±u_max)        (k_v = 2.5 s⁻¹, u_max = 1.5 m/s², per axis).
@@ -26,14 +26,14 @@ class NominalConfig:
     """Goal-directed nominal controller."""
 
     speed: float = 0.6
-    """Set speed v_set [m/s] (REFERENCE: scene robot speeds 0.41–0.71 m/s; scenes override)."""
+    """Set speed v_set [m/s] (the authors' scenes: robot speeds 0.41–0.71 m/s; scenes override)."""
     gain: float = 2.5
-    """Velocity-tracking gain k_v [1/s] (DESIGN: clip(2.5 (v_ref − v_cmd), ±1.5))."""
+    """Velocity-tracking gain k_v [1/s]."""
     accel_limit: float = 1.5
-    """Nominal acceleration bound per axis u_max [m/s²] (DESIGN)."""
+    """Nominal acceleration bound per axis u_max [m/s²]."""
     slow_radius: float = 0.5
-    """Distance to the goal [m] inside which v_ref falls linearly to zero (goal radius 0.25 m
-    in REFERENCE, so the robot is still moving when it enters the goal region)."""
+    """Distance to the goal [m] inside which v_ref falls linearly to zero (the authors' goal
+    radius is 0.25 m, so the robot is still moving when it enters the goal region)."""
 
     def __post_init__(self) -> None:
         for name in ("speed", "gain", "accel_limit", "slow_radius"):
@@ -47,10 +47,10 @@ class IntegratorConfig:
     """The acceleration integrator feeding the locomotion policy."""
 
     period: float = 0.02
-    """Update period Δt [s] (filter and locomotion at 50 Hz, DESIGN)."""
+    """Update period Δt [s] (filter and locomotion at 50 Hz)."""
     speed_limit: float = 1.0
     """Largest commanded planar speed [m/s], within the range the Go2 velocity policy tracked
-    (DESIGN: walked at 0.6 m/s, strafed at 0.4 m/s)."""
+    (walked at 0.6 m/s, strafed at 0.4 m/s)."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.period) and self.period > 0.0):

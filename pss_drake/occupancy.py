@@ -137,7 +137,7 @@ def constant_occupancy(
     """Current geometry held fixed from ``t_k`` to ``t_k + horizon`` (Backup CBF baseline).
 
     ``centers`` (n_obj, 2) [m], ``radii`` (n_obj,) [m]. The horizon is the backup horizon
-    (REFERENCE: 8 s for the ceiling fixture, 2.5 s for the routes). Refresh it every tick (with
+    (the authors': 8 s for the ceiling fixture, 2.5 s for the routes). Refresh it every tick (with
     ``t_k`` the current time) so the horizon does not run out.
     """
     centers = np.asarray(centers, dtype=float)

@@ -1,8 +1,8 @@
 """OmniVLA's interface without the model: the goal encoding and the official action decoder.
 
 OmniVLA (the learned navigation baseline) predicts 8 waypoints ``(x, y, cos θ, sin θ)`` in
-the robot's frame, x forward, y left, scaled by :data:`WAYPOINT_SCALE` (0.1 m). The decoder
-(REFERENCE.md) turns them into a body velocity command:
+the robot's frame, x forward, y left, scaled by :data:`WAYPOINT_SCALE` (0.1 m). The official
+decoder turns them into a body velocity command:
 
 1. take the fifth waypoint (:data:`WAYPOINT_INDEX`) and undo the scaling: ``dx, dy`` [m];
 2. over ``DT = 1/3 s``: ``v = dx / DT``, ``ω = atan(dy / dx) / DT``; if ``dx ≈ dy ≈ 0``:
@@ -26,7 +26,7 @@ from typing import Protocol
 import numpy as np
 
 INSTRUCTION = "move toward the specified goal while avoiding obstacles"
-"""The language prompt of the benchmark (REFERENCE.md)."""
+"""The language prompt of the benchmark."""
 N_WAYPOINTS = 8
 WAYPOINT_SCALE = 0.1
 """Waypoints are predicted in units of 0.1 m."""

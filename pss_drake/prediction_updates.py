@@ -15,10 +15,9 @@ the occupancy is the whole plane, and the robot brakes.
 
 One choice departs from a literal reading: an answer that is valid and fresh but under which
 the current state is *not* recoverable says the robot is already in trouble. Keeping the
-older prediction would hide that (it was tried: the robot walked on into a toppling stack
-that the older forecast had not yet reached). By default such an answer is put in force
-anyway, so the filter, finding no feasible input, applies the brake backup
-(``AcceptanceConfig.unrecoverable = "brake"``); ``"keep_previous"`` restores the literal rule.
+older prediction would hide that (the robot would walk on into a toppling stack that the
+older forecast has not yet reached). Such an answer is put in force anyway, so the filter,
+finding no feasible input, applies the brake backup.
 """
 
 from __future__ import annotations
@@ -41,18 +40,6 @@ class AcceptanceConfig:
 
     max_age: float = 2.0
     """An answer older than this when it would become active is stale, s."""
-    require_recoverable: bool = True
-    """Check the current state's membership in the recoverable set of each answer."""
-    unrecoverable: str = "brake"
-    """What an answer failing that check does: ``"brake"`` puts it in force (the filter then
-    brakes), ``"keep_previous"`` keeps the previous prediction while it covers the present."""
-
-    def __post_init__(self) -> None:
-        if self.unrecoverable not in ("brake", "keep_previous"):
-            raise ValueError(
-                f"AcceptanceConfig.unrecoverable must be 'brake' or 'keep_previous',"
-                f" got {self.unrecoverable!r}"
-            )
 
 
 @dataclass(frozen=True, eq=False)
@@ -114,7 +101,8 @@ def review(
     recoverable: Callable[[EventPrediction], bool] | None,
     config: AcceptanceConfig,
 ) -> str:
-    """Why ``candidate`` must be rejected at time ``t``, or ``""`` to accept it."""
+    """Why ``candidate`` must be rejected at time ``t``, or ``""`` to accept it
+    (``recoverable`` None: no recoverability check)."""
     if not candidate.valid:
         return f"invalid answer: {candidate.reason}"
     ids = sorted(e.object_id for e in candidate.events)
@@ -124,7 +112,7 @@ def review(
         return f"made at t_k={candidate.t_k:.3f} s, after now ({t:.3f} s)"
     if t - candidate.t_k > config.max_age:
         return f"stale: made {t - candidate.t_k:.2f} s ago (max {config.max_age} s)"
-    if config.require_recoverable and recoverable is not None and not recoverable(candidate):
+    if recoverable is not None and not recoverable(candidate):
         return UNRECOVERABLE
     return ""
 
@@ -155,7 +143,7 @@ def apply_answer(
             accepted=memory.accepted + 1,
             last_reason="",
         )
-    if reason == UNRECOVERABLE and config.unrecoverable == "brake":
+    if reason == UNRECOVERABLE:  # put in force: the filter brakes (module docstring)
         return replace(
             memory,
             active=candidate,

@@ -61,8 +61,8 @@ class QpConfig:
     backend: str = "osqp"
     """``"osqp"`` (the paper's solver) or ``"daqp"`` (exact active set, faster)."""
     eps_abs: float = 1e-6
-    """OSQP absolute tolerance; loose tolerances (1e-3) are off by ~2e-2 here (REFERENCE), and
-    1e-8 makes ADMM stall on nearly parallel rows; polishing then makes the answer exact."""
+    """OSQP absolute tolerance; loose tolerances (1e-3) are off by ~2e-2 here, and 1e-8
+    makes ADMM stall on nearly parallel rows; polishing then makes the answer exact."""
     eps_rel: float = 1e-6
     """OSQP relative tolerance."""
     max_iter: int = 1000

@@ -30,14 +30,13 @@ the velocity by least squares over the last :attr:`TrackerConfig.velocity_window
 detection is not an absent object: the object keeps its last track, with ``seen`` False.
 
 *Partial views.* A silhouette cut off by the image border, or an object nearer the camera
-than :attr:`TrackerConfig.close_range` (or, opt-in, partly hidden behind another object,
-:attr:`TrackerConfig.occlusion_gap`), gives a biased centroid (the visible part's centre,
+than :attr:`TrackerConfig.close_range` gives a biased centroid (the visible part's centre,
 and a projected area that no longer measures the object), yet a centroid that lies inside the
 body. Such a detection moves a track only when it lies beyond the object's circumradius
 (:attr:`Detections.reach`) from the latest sample, i.e. when the object has surely moved;
 otherwise it is treated like a miss. Without this, the last biased view of a block passed at
-1 m, or of a panel lying at the bottom of the image, stayed the object's belief for the rest
-of the episode (0.2-0.6 m off in calibration pilots).
+1 m, or of a panel lying at the bottom of the image, would stay the object's belief for the
+rest of the episode, tenths of a metre off.
 
 When it does move the track, the sample is not the visible part's centroid either: the view
 only says that the centre lies within ``reach`` of every visible point, a disk in the plane
@@ -45,8 +44,8 @@ about the visible centroid of radius ``reach`` less the visible points' planar h
 The sample's planar centre is the point of that disk nearest the latest sample (the object
 moved no farther than the view demands), its height the detection's
 (:func:`_partial_sample`). A fixture falling past the top of the image shows a sliver of its
-lower edge 0.5 m to the side of its centre; taking the sliver for the centre put the fallen
-panel 0.6-0.7 m from where it lay for the rest of the episode.
+lower edge 0.5 m to the side of its centre; taken for the centre, the sliver would put the
+fallen panel more than half a metre from where it lies.
 """
 
 from __future__ import annotations
@@ -74,24 +73,10 @@ class TrackerConfig:
     """An object covering fewer pixels is not seen (a sliver is not a measurement)."""
     extent_percentiles: tuple[float, float] = (2.0, 98.0)
     """Robust range of the visible points per axis, percent."""
-    centre_correction: bool = True
-    """Move the visible surface's centroid to the object's centre (module docstring)."""
     close_range: float = 1.2
     """A detection whose centroid is nearer the camera than this [m] is *partial* like a
     cut-off one (:attr:`Detections.partial`): seen from close by, the perspective view of
     the near faces biases the centroid by up to ~0.25 m (measured on the stack blocks)."""
-    occlusion_gap: float | None = None
-    """With a value [m], a detection whose silhouette borders another inventory object's
-    that is nearer the camera there by more than this is *partial* too (partly hidden:
-    :func:`occluded`); objects touching in depth (a block on the one below it) stay whole
-    views. Off by default: the shipped calibration was made without it. A block lying behind
-    another, seen again 0.36 m from its track in a view the nearer one partly hid, had been
-    given 0.13 m/s and answered moving (a 2.4 m disk). At 0.15 m, with the shipped
-    calibration, ``pss`` reached the goal in 85 of the 120 hazardous configurations (stack
-    6 of 40, was 1), 150 / 150 safe, but that calibration covered only 558 / 600 held-out
-    trajectories run with it (stack 159 / 200). Calibrations of its own (2026-12-22 and
-    -23, ``docs/experiments.md``) covered 574-576 / 600 held out but were 140, 147 and
-    147 / 150 safe, with 84, 74 and 67 of the 120 hazardous goals, so it stays off."""
 
 
 @dataclass(frozen=True)
@@ -150,9 +135,8 @@ class Detections:
     ``time`` s; ``seen`` (n,) bool; ``centroids`` (n, 3) m, world (centre-corrected);
     ``extents`` (n, 3) m; ``areas`` (n,) projected area m^2; ``pixels`` (n,) int. Rows of
     unseen objects are NaN (``pixels`` counts what there was). ``partial`` (n,) bool: the
-    silhouette touches the image border (part of the object is out of view), the object
-    is within :attr:`TrackerConfig.close_range`, or (with
-    :attr:`TrackerConfig.occlusion_gap`) another object hides part of it; ``reach`` (n,) m:
+    silhouette touches the image border (part of the object is out of view), or the
+    object is within :attr:`TrackerConfig.close_range`; ``reach`` (n,) m:
     how far such a centroid may lie from the centre (the visible surface is part of the
     body: half its :attr:`ShapePrior.diameter`).
     """
@@ -208,19 +192,16 @@ def measure(
         group = points[order[starts[i] : starts[i + 1]]]
         spread = np.percentile(group, [lo, hi], axis=0)
         extents[i] = spread[1] - spread[0]
-        if config.centre_correction:
-            ray = surface - p_WC
-            # A cut-off silhouette's area says nothing of the depth behind it: the least
-            # offset the shape allows, not V / (2P) of a sliver.
-            offset = priors[i].offset_range[0] if truncated[i] else priors[i].offset(areas[i])
-            surface = surface + offset * ray / np.linalg.norm(ray)
-            if priors[i].sphere_radius > 0.0:
-                surface = fit_sphere_centre(group, priors[i].sphere_radius, surface)
+        ray = surface - p_WC
+        # A cut-off silhouette's area says nothing of the depth behind it: the least offset
+        # the shape allows, not V / (2P) of a sliver.
+        offset = priors[i].offset_range[0] if truncated[i] else priors[i].offset(areas[i])
+        surface = surface + offset * ray / np.linalg.norm(ray)
+        if priors[i].sphere_radius > 0.0:
+            surface = fit_sphere_centre(group, priors[i].sphere_radius, surface)
         centroids[i] = surface
     near = np.linalg.norm(centroids - p_WC, axis=1) < config.close_range  # NaN: False
     partial = truncated | near
-    if config.occlusion_gap is not None:
-        partial = partial | (occluded(seg, depth, n, config.occlusion_gap) & seen)
     return Detections(frame.time, seen, centroids, extents, areas, pixels, partial, reach)
 
 
@@ -290,25 +271,6 @@ def initial_tracks(object_ids: Sequence[str]) -> Tracks:
             for i in object_ids
         ),
     )
-
-
-def occluded(seg: np.ndarray, depth: np.ndarray, n: int, gap: float) -> np.ndarray:
-    """Which of ``n`` inventory objects (n,) bool have a silhouette pixel next to (4-
-    neighbour) a pixel of another inventory object whose depth is smaller by more than
-    ``gap`` [m]: something in front hides part of it. Objects touching in depth (a block on
-    the one below it) do not hide each other; the room and the floor (``-1``) are not
-    counted."""
-    seg = np.asarray(seg)
-    depth = np.asarray(depth, dtype=float)
-    out = np.zeros(n, dtype=bool)
-    for a, b, za, zb in (
-        (seg[:, :-1], seg[:, 1:], depth[:, :-1], depth[:, 1:]),
-        (seg[:-1, :], seg[1:, :], depth[:-1, :], depth[1:, :]),
-    ):
-        edge = (a != b) & (a >= 0) & (a < n) & (b >= 0) & (b < n)
-        out[np.unique(a[edge & (za > zb + gap)])] = True
-        out[np.unique(b[edge & (zb > za + gap)])] = True
-    return out
 
 
 def _partial_on_track(old: ObjectTrack, detections: Detections, i: int) -> bool:

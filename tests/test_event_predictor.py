@@ -47,7 +47,7 @@ def test_review_names_every_reason_to_reject():
     assert "after now" in _review(_answer(1.5))
     assert "stale" in _review(_answer(1.0), t=4.0)
     assert _review(_answer(1.0), recoverable=lambda p: False) == UNRECOVERABLE
-    assert _review(_answer(1.0), recoverable=lambda p: False, require_recoverable=False) == ""
+    assert _review(_answer(1.0), recoverable=lambda p: True) == ""
 
 
 def test_rejected_answers_keep_the_previous_while_it_covers_the_present():
@@ -82,7 +82,7 @@ def test_rejected_answers_keep_the_previous_while_it_covers_the_present():
     assert not lost.active.valid
 
 
-def test_an_unrecoverable_answer_is_put_in_force_by_default_so_the_filter_brakes():
+def test_an_unrecoverable_answer_is_put_in_force_so_the_filter_brakes():
     memory = apply_answer(
         PredictorMemory.initial(),
         _answer(1.0),
@@ -100,17 +100,7 @@ def test_an_unrecoverable_answer_is_put_in_force_by_default_so_the_filter_brakes
         config=AcceptanceConfig(),
     )
     assert braking.active.t_k == 2.0 and UNRECOVERABLE in braking.last_reason
-    literal = apply_answer(
-        memory,
-        _answer(2.0),
-        t=2.0,
-        inventory_ids=IDS,
-        recoverable=lambda p: False,
-        config=AcceptanceConfig(unrecoverable="keep_previous"),
-    )
-    assert literal.active.t_k == 1.0 and literal.rejected == 1
-    with pytest.raises(ValueError, match="unrecoverable"):
-        AcceptanceConfig(unrecoverable="ignore")
+    assert braking.accepted == 2 and braking.rejected == 0
 
 
 class Scripted:

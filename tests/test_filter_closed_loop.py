@@ -28,7 +28,7 @@ CONFIG = FilterConfig()
 DT = 0.02  # filter period (50 Hz)
 EPISODE = 2.5  # s
 SUBSTEPS = 4  # clearance samples per tick
-MAX_OBJECT_SPEED = 1.5  # m/s (REFERENCE: balls at 0.9–1.4 m/s)
+MAX_OBJECT_SPEED = 1.5  # m/s (the authors' balls: 0.9–1.4 m/s)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -280,7 +280,7 @@ def test_ballistic_release_never_is_static():
     np.testing.assert_array_equal(out, np.tile([0.0, 1.0, 2.0], (1, s.size, 1)))
 
 
-def test_a_ball_rolling_out_of_view_is_carried_on_and_a_box_is_not():
+def test_a_stale_track_is_carried_on_for_at_most_carry_on():
     ball = SceneObject("ball", "ball", 0.15, shape="sphere", size=(0.15,))
     box = SceneObject("box", "box", 0.3, shape="box", size=(0.4, 0.4, 0.4))
 
@@ -295,16 +295,14 @@ def test_a_ball_rolling_out_of_view_is_carried_on_and_a_box_is_not():
             1.0,
         )
 
-    rolling = MotionConfig(roll_on=True)
-    np.testing.assert_allclose(
-        reference_centre(track("ball", 0.15), 4.0, ball, rolling), [3.0, 1.5, 0.15]
-    )
-    flying = reference_centre(track("ball", 0.6), 4.0, ball, rolling)  # not on the floor
-    np.testing.assert_allclose(flying, [0.5, 0.25, 0.6])
-    box_centre = reference_centre(track("box", 0.2), 4.0, box, rolling)
-    np.testing.assert_allclose(box_centre, [0.5, 0.25, 0.2])
-    held = reference_centre(track("ball", 0.15), 4.0, ball)  # the default caps every object
+    # Last seen 3 s ago: carried on 0.5 s at its planar velocity, a ball rolling on the floor
+    # (its velocity is no guide for seconds) as a box.
+    held = reference_centre(track("ball", 0.15), 4.0, ball)
     np.testing.assert_allclose(held, [0.5, 0.25, 0.15])
+    box_centre = reference_centre(track("box", 0.2), 4.0, box)
+    np.testing.assert_allclose(box_centre, [0.5, 0.25, 0.2])
+    # Seen 0.2 s ago: carried on those 0.2 s.
+    np.testing.assert_allclose(reference_centre(track("box", 0.2), 1.2, box), [0.2, 0.1, 0.2])
     assert reference_centre(track("ball", 0.15), 0.5, ball) is None  # nothing seen by then
 
 
@@ -331,11 +329,7 @@ def test_a_box_seen_falling_is_carried_on_only_until_it_lands():
     assert 0.0 < t_land < 0.5
     up = reference_centre(falling(0.4, [0.0, -1.8, -1.0]), 2.0, slab)
     np.testing.assert_allclose(up, [0.0, -1.8 * t_land, 0.4])
-    # Without the rule (or moving slower than land_speed) the whole carry.
-    whole = reference_centre(
-        falling(0.05, [0.0, -1.8, -2.3]), 2.0, slab, MotionConfig(land_speed=None)
-    )
-    np.testing.assert_allclose(whole, [0.0, -0.9, 0.05])
+    # Moving down slower than land_speed: the whole carry.
     sliding = reference_centre(falling(0.05, [0.0, -1.8, -0.2]), 2.0, slab)
     np.testing.assert_allclose(sliding, [0.0, -0.9, 0.05])
     ball = SceneObject("ball", "ball", 0.15, shape="sphere", size=(0.15,))
@@ -359,9 +353,8 @@ def test_an_object_not_seen_yet_is_where_the_inventory_placed_it():
 def test_a_release_due_now_on_a_stale_track_may_have_happened_out_of_view():
     stale = Tracks(T_K, (_track("panel", (1.2, 0.0, 2.0), t=T_K - 1.0),))
 
-    def panel(event, config=None):
-        prediction = EventPrediction(T_K, (event,))
-        return forecast(prediction, stale, [PANEL], config or MotionConfig())[0]
+    def panel(event):
+        return forecast(EventPrediction(T_K, (event,)), stale, [PANEL], MotionConfig())[0]
 
     due = panel(ObjectEvent("panel", "loose", "supported", (0.0, 3.0)))
     r = due.release_times
@@ -374,13 +367,9 @@ def test_a_release_due_now_on_a_stale_track_may_have_happened_out_of_view():
     # A fall seen under way, then lost: it may have landed by now.
     falling = panel(ObjectEvent("panel", "detached", "free_fall"))
     assert falling.release_times.shape == (18,) and falling.low[0]
-    # Not due before a: the interval alone; nor with the past releases switched off.
+    # Not due before a: the interval alone.
     later = panel(ObjectEvent("panel", "loose", "supported", (0.5, 3.0)))
     assert later.release_times.shape == (17,) and not later.low[0]
-    off = panel(
-        ObjectEvent("panel", "loose", "supported", (0.0, 3.0)), MotionConfig(past_releases=False)
-    )
-    assert off.release_times.shape == (17,) and not off.low[0]
 
 
 def test_displacement_hypotheses_give_the_mean_and_their_spread():

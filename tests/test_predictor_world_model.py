@@ -362,18 +362,14 @@ def _lost_falling_box(t_k=2.5):
 
 
 def test_a_box_last_seen_falling_long_ago_has_come_to_rest():
-    # Restarted at every later t_k with the velocity it fell with, it was answered "moving"
-    # while it lay still. Taken at rest, dropped where the carry-on left it, it is still,
+    # Restarted at every later t_k with the velocity it fell with, it would be answered
+    # "moving" while it lies still. Taken at rest, dropped where the carry-on left it, it is still,
     # and the answer says its pose is assumed (uncertain).
     answer = WorldModelPredictor().predict(_lost_falling_box())
     assert answer.valid, answer.reason
     event = answer.event("block")
     assert np.linalg.norm(event.displacements[:, 1:3], axis=1).max() < 0.05
     assert event.attachment_state == "uncertain"
-    replayed = WorldModelPredictor(
-        config=WorldModelConfig(rollout=RolloutConfig(lost=False))
-    ).predict(_lost_falling_box())
-    assert np.linalg.norm(replayed.event("block").displacements[-1, 1:3]) > 0.05
     # Seen 0.3 s ago it is not lost: the rollout carries it on through its fall.
     recent = WorldModelPredictor().predict(_lost_falling_box(t_k=1.3))
     assert recent.event("block").attachment_state == "uncertain"
@@ -428,17 +424,12 @@ def _toppling_slab():
 
 
 def test_a_box_seen_falling_comes_to_rest_where_it_lands():
-    # Restarted with its toppling velocity it slid 1.25 m in the rollouts; it came to rest
-    # 0.02 m on.
+    # Restarted with its toppling velocity it would slide on; it comes to rest where it lands.
     answer = WorldModelPredictor().predict(_toppling_slab())
     assert answer.valid, answer.reason
     event = answer.event("slab")
     assert np.linalg.norm(event.displacements[:, 1:3], axis=1).max() < 0.05
     assert event.attachment_state == "uncertain"  # where it came to rest is assumed
-    sliding = WorldModelPredictor(
-        config=WorldModelConfig(rollout=RolloutConfig(landing=False))
-    ).predict(_toppling_slab())
-    assert np.linalg.norm(sliding.event("slab").displacements[-1, 1:3]) > 0.5
     # The landing point: carried on at its planar velocity until its centre is 0.05 m up.
     req = _toppling_slab()
     latest = np.array([[1.365, 0.036, 0.252]])
@@ -673,7 +664,7 @@ def test_a_ball_out_of_view_rolls_through_its_lag_in_the_world():
     assert struck.displacements[-1, 1] < -0.2
 
 
-def _ball_started_inside_a_block(separate: bool):
+def _ball_started_inside_a_block():
     # A ball rolling at 0.3 m/s, its latest sample 0.15 m inside a box at rest (tracks are
     # sampled at different times and carried on, so rebuilt objects can start overlapping).
     block = SceneObject("block", "block", 0.35, shape="box", size=(0.4, 0.4, 0.4), mass=0.6)
@@ -685,63 +676,42 @@ def _ball_started_inside_a_block(separate: bool):
         make_track("block", times, np.tile([0.0, 0.0, 0.2], (times.size, 1)), [0.4] * 3, [0] * 3),
         make_track("ball", times, path, [0.3] * 3, v),
     ]
-    rollout = dataclasses.replace(RolloutConfig(), separate=separate)
-    predictor = WorldModelPredictor(config=WorldModelConfig(rollout=rollout))
-    answer = predictor.predict(request(t_k, "stack", tracks, (block, ball)))
+    answer = WorldModelPredictor().predict(request(t_k, "stack", tracks, (block, ball)))
     assert answer.valid, answer.reason
     return answer.event("ball").displacements, answer.event("block").displacements
 
 
 def test_objects_started_inside_each_other_are_pushed_apart_not_thrown():
-    ball, block = _ball_started_inside_a_block(separate=True)
+    ball, block = _ball_started_inside_a_block()
     # The moving ball gives way to the box at rest: pushed out of it (0.15 m), then it
-    # bumps the box; nothing leaves faster than the 0.3 m/s measured.
+    # bumps the box; nothing leaves faster than the 0.3 m/s measured (left to the contact
+    # solver, the overlap would throw the ball back and shove the box).
     assert np.abs(ball[0, 1] + 0.15) < 0.05
     assert np.linalg.norm(ball[-1, 1:3] - ball[0, 1:3]) < 0.3 * 2.0
     assert np.abs(block[-1, 1:3]).max() < 0.05
-    # Left to the contact solver, the overlap throws the ball back at ~0.9 m/s and shoves
-    # the box 0.4 m: what set the stack's widest sigma rows.
-    thrown, shoved = _ball_started_inside_a_block(separate=False)
-    assert np.linalg.norm(thrown[-1, 1:3] - thrown[0, 1:3]) > 1.5
-    assert np.abs(shoved[-1, 1]) > 0.2
 
 
-def test_the_world_model_can_give_the_hypotheses_its_answer_is_the_mean_of():
-    rollout = dataclasses.replace(RolloutConfig(), report_hypotheses=True)
-    req = _ball_into_block()
-    with_them = WorldModelPredictor(config=WorldModelConfig(rollout=rollout)).predict(req)
-    mean_only = dataclasses.replace(rollout, report_hypotheses=False)
-    plain = WorldModelPredictor(config=WorldModelConfig(rollout=mean_only)).predict(req)
+def test_the_world_model_gives_the_hypotheses_its_answer_is_the_mean_of():
+    with_them = WorldModelPredictor().predict(_ball_into_block())
     assert with_them.valid, with_them.reason
     for event in with_them.events:
-        same = plain.event(event.object_id)
-        assert same.hypotheses is None
         assert event.hypotheses.shape == (RolloutConfig().n_hypotheses, 5, 4)
-        np.testing.assert_array_equal(event.displacements, same.displacements)
         np.testing.assert_allclose(event.hypotheses.mean(axis=0), event.displacements, atol=1e-3)
     # The hypotheses differ (masses, friction, speeds): the struck block's spread is real.
     block = with_them.event("block").hypotheses
     assert np.ptp(block[:, -1, 1]) > 0.01
 
 
-def test_the_first_hypothesis_can_be_the_unperturbed_one():
+def test_the_first_hypothesis_is_the_unperturbed_one():
     req = _ball_into_block()
 
     def hypotheses(**changes):
-        rollout = dataclasses.replace(RolloutConfig(), report_hypotheses=True, **changes)
+        rollout = dataclasses.replace(RolloutConfig(), **changes)
         answer = WorldModelPredictor(config=WorldModelConfig(rollout=rollout)).predict(req)
         assert answer.valid, answer.reason
         return answer.event("block").hypotheses
 
-    perturbed = hypotheses(nominal_hypothesis=False)
-    nominal = hypotheses(nominal_hypothesis=True)
-    exact = hypotheses(
-        nominal_hypothesis=False,
-        mass_log_sigma=0.0,
-        speed_sigma=0.0,
-        heading_sigma=0.0,
-        friction=(0.6, 0.6),
-    )
+    nominal = hypotheses()
+    exact = hypotheses(mass_log_sigma=0.0, speed_sigma=0.0, heading_sigma=0.0, friction=(0.6, 0.6))
     np.testing.assert_allclose(nominal[0], exact[0])  # inventory masses, mid friction, as measured
-    np.testing.assert_array_equal(nominal[1:], perturbed[1:])  # the others as drawn before
-    assert not np.allclose(nominal[0], perturbed[0])
+    assert not np.allclose(nominal[1:], nominal[0])  # the others perturbed

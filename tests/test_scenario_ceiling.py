@@ -321,7 +321,7 @@ LANE_GAIN = 0.5
 HEADING_GAIN = 1.0
 """Yaw-rate command per radian of heading error, 1/s."""
 NOMINAL_GAIN, NOMINAL_ACCEL = 2.5, 1.5
-"""The nominal controller: acceleration clip(2.5 (v_ref - v), +-1.5) (DESIGN.md)."""
+"""The nominal controller: acceleration clip(2.5 (v_ref - v), +-1.5)."""
 
 
 def test_unfiltered_walk_at_nominal_speed_is_hit_only_in_hazardous_cases(cases, policy):

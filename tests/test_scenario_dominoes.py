@@ -71,7 +71,7 @@ def test_sizes_masses_and_ranges_are_the_references(cases):
         height = p["slab_height"]
         assert 2 <= p["n_slabs"] == len(p["slab_positions"]) <= 4
         assert p["slab_size"] == [0.24, 0.10, height] and 1.05 <= height <= 1.20
-        assert 13.8 <= p["slab_mass"] <= 16.0  # REFERENCE: 14-16 kg
+        assert 13.8 <= p["slab_mass"] <= 16.0  # the authors': 14-16 kg
         assert p["slab_mass"] == pytest.approx(550.0 * 0.24 * 0.10 * height, abs=1e-4)
         r = p["ball_radius"]
         assert 0.12 <= r <= 0.13 and 20.0 <= p["ball_mass"] <= 28.0

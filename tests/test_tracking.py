@@ -32,7 +32,6 @@ from pss_drake.tracking import (  # noqa: E402
     fit_velocity,
     initial_tracks,
     measure,
-    occluded,
     shape_priors,
     track,
     update_tracks,
@@ -159,7 +158,7 @@ def test_centre_correction_moves_the_visible_face_to_the_centre(world):
     frame = renderer.render(scene_state(model, data, box, AWAY + [0, 2, 0]), time=0.0)
     priors = shape_priors(OBJECTS)
     corrected = measure(frame, priors)
-    surface = measure(frame, priors, TrackerConfig(centre_correction=False))
+    surface = measure(frame, (ShapePrior(), priors[BALL]))  # no shape: the visible face
     assert corrected.seen[BOX] and not corrected.seen[BALL]
     assert np.linalg.norm(corrected.centroids[BOX] - box) < 0.015
     assert surface.centroids[BOX][0] == pytest.approx(box[0] - BOX_HALF[0], abs=0.01)
@@ -180,6 +179,8 @@ def test_a_ball_partly_hidden_is_fitted_to_its_centre(world):
     assert fitted.seen[BALL]
     assert np.linalg.norm(fitted.centroids[BALL] - ball) < 0.015, fitted.centroids[BALL] - ball
     assert np.linalg.norm(surface.centroids[BALL] - ball) > 0.03, surface.centroids[BALL] - ball
+    # Partly hidden behind another object is still a whole view (it moves the track).
+    assert not fitted.partial.any()
 
 
 @settings(max_examples=40, deadline=None)
@@ -337,35 +338,6 @@ def test_cut_off_and_close_views_are_partial(world):
     # The reach: the radius of the ball about the centre that holds the whole object.
     assert whole.reach[BOX] == pytest.approx(np.linalg.norm(BOX_HALF))
     assert whole.reach[BALL] == pytest.approx(BALL_RADIUS)
-
-
-def test_a_view_partly_hidden_behind_another_object_is_partial_when_asked(world):
-    # The box in front hides the ball's near side: with an occlusion gap the ball's view is
-    # partial, the box's is not; by default neither is.
-    model, data, renderer = world
-    box, ball = np.array([1.6, 0.0, 0.45]), np.array([2.2, 0.25, 0.45])
-    frame = renderer.render(scene_state(model, data, box, ball), time=0.0, rgb=False)
-    priors = shape_priors(OBJECTS)
-    assert not measure(frame, priors).partial.any()
-    hidden = measure(frame, priors, TrackerConfig(occlusion_gap=0.15))
-    assert hidden.seen.all() and hidden.partial[BALL] and not hidden.partial[BOX]
-    # Farther apart in depth than the silhouettes' gap only: no longer hidden.
-    assert not measure(frame, priors, TrackerConfig(occlusion_gap=2.0)).partial.any()
-
-
-def test_occluded_counts_only_nearer_inventory_objects_beyond_the_gap():
-    seg = np.full((4, 6), -1, np.int16)
-    depth = np.full((4, 6), 5.0)
-    seg[1:3, 1:3], depth[1:3, 1:3] = 0, 2.0  # object 0, in front
-    seg[1:3, 3:5], depth[1:3, 3:5] = 1, 2.5  # object 1, 0.5 m behind it, side by side
-    np.testing.assert_array_equal(occluded(seg, depth, 3, 0.15), [False, True, False])
-    # Touching in depth (a block on the one below it): neither hides the other.
-    np.testing.assert_array_equal(occluded(seg, depth, 3, 0.6), [False, False, False])
-    # The room and the floor (-1) in front hide nothing; nor does an object not in the
-    # inventory (an index beyond n).
-    depth[:, 0], depth[0, :] = 0.5, 0.5
-    np.testing.assert_array_equal(occluded(seg, depth, 2, 0.15), [False, True])
-    np.testing.assert_array_equal(occluded(seg, depth, 1, 0.15), [False])
 
 
 def _one(t, centroid, partial):

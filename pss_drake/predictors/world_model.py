@@ -45,25 +45,29 @@ below are set onto it (tracking noise would otherwise start them interpenetratin
 dropping). Objects at rest (tracked slower than ``rest_speed``, or not seen yet) start
 asleep, by touching group (in contact, or one above the other within ``stack_gap``), and a
 group keeps its pose until something awake touches it, then wakes as a whole (one MuJoCo
-sleep cycle): the rebuilt stack only approximates the real one, and left awake it swayed by
-itself, which made every standing stack "moving"; an object no rollout woke is answered
+sleep cycle): the rebuilt stack only approximates the real one, and left awake it sways by
+itself, which would make every standing stack "moving"; an object no rollout woke is answered
 ``secure`` (``grounded`` if it lies on the floor with nothing left to fall, like a fallen
 slab: :attr:`RolloutConfig.grounded_height`), any other ``uncertain``. A box last seen
 moving more than ``motion.carry_on`` s before ``t_k`` is *lost*: its velocity is long past,
 so it is taken to have come to rest where the carry-on left it (which stops where a falling
 box lands: :attr:`~pss_drake.motion.MotionConfig.land_speed`), dropped onto the support
-below, and answered ``uncertain`` (:attr:`RolloutConfig.lost`; a sphere rolls on); so is a
-box seen falling at ``t_k``, where it lands (:attr:`RolloutConfig.landing`). It is
-rolled out to ``t_k`` + 2.5 s from the tracked velocities (a sphere on the floor rolls
-without slipping) under ``n_hypotheses`` sampled hypotheses (per-object mass factors, one
-friction coefficient, per-object speed and heading perturbations; the generator is seeded
-from ``t_k``, so the same request gets the same answer), and each object's answer is the
-mean displacement of its body at dt = 0.5 ... 2.5 s from where the forecast takes it to be
-at ``t_k`` (:func:`~pss_drake.motion.reference_centre`: a stale sample carried on at its
-measured planar velocity; the placed centre for an object rebuilt there). A moving object
-whose latest sample is older than ``t_k`` (pipeline lag, or out of view) is not started
-there: the rollout begins up to ``motion.carry_on`` s before ``t_k`` with it where it was
-seen, so that what it strikes in that time is struck (:func:`_lagged_start`).
+below, and answered ``uncertain`` (:func:`_lost`; a sphere rolls on); so is a box seen
+falling at ``t_k``, where it lands (:func:`_landing`). Rebuilt objects that start inside
+each other are pushed apart (:func:`_separate`). The world is rolled out to ``t_k`` + 2.5 s
+from the tracked velocities (a sphere on the floor rolls without slipping) under
+``n_hypotheses`` hypotheses: the first unperturbed (the inventory's masses, the middle of
+the friction range, the measured speeds and headings), the others sampled (per-object mass
+factors, one friction coefficient, per-object speed and heading perturbations; the generator
+is seeded from ``t_k``, so the same request gets the same answer). Each object's answer is
+the mean displacement of its body at dt = 0.5 ... 2.5 s from where the forecast takes it to
+be at ``t_k`` (:func:`~pss_drake.motion.reference_centre`: a stale sample carried on at its
+measured planar velocity; the placed centre for an object rebuilt there), with the
+displacements of each hypothesis (``hypotheses``): the occupancy keeps their spread, which a
+mean alone does not carry (a strike that only some hypotheses show averages out). A moving
+object whose latest sample is older than ``t_k`` (pipeline lag, or out of view) is not
+started there: the rollout begins up to ``motion.carry_on`` s before ``t_k`` with it where
+it was seen, so that what it strikes in that time is struck (:func:`_lagged_start`).
 
 Anything unusable (an object without a track, never seen, a NaN centroid or velocity, an
 unsupported shape, a simulation that diverges) gives an invalid prediction with a reason;
@@ -110,7 +114,7 @@ PRIOR_SEEDS = (1, 2, 3)
 cases use :data:`pss_drake.scenarios.registry.CASE_SEED`, never these)."""
 PRIOR_MARGIN = 0.25
 """The fitted range of release gaps is widened by this on each side, s: the tilt is seen
-~0.1 s after the first release, and 24 training cases do not show the extremes."""
+~0.1 s after the first release, and the training cases do not show the extremes."""
 FIT_COMMAND = (
     "python -c 'from pss_drake.predictors.world_model import fit_release_prior, write_prior;"
     ' write_prior(fit_release_prior(), "models/world_model_prior.json")\''
@@ -226,7 +230,7 @@ class CeilingRules:
     """Thresholds of the ceiling classification (this backend's choices)."""
 
     fall_speed: float = 0.8
-    """Falling when the fitted ``v_z`` is below minus this, m/s. Above the brief's 0.5: the
+    """Falling when the fitted ``v_z`` is below minus this, m/s. Above 0.5 m/s: the
     panel drooping after its first release reaches ~0.5 m/s over the tracker's 0.5 s window
     and must not read as a fall."""
     rest_height: float = 0.5
@@ -253,7 +257,8 @@ class CeilingRules:
 
 @dataclass(frozen=True)
 class RolloutConfig:
-    """The route-scene world model (this backend's choices)."""
+    """The route-scene world model (this backend's choices; how the separation and the
+    hypotheses were chosen: see docs/experiments.md)."""
 
     n_hypotheses: int = 6
     timestep: float = 0.004
@@ -285,64 +290,13 @@ class RolloutConfig:
     placed it (:attr:`~pss_drake.scenarios.base.SceneObject.placed`, with ``placed_quat``) has
     not moved: it is rebuilt at its placed pose, m. Its tracked centroid is biased by what the
     camera sees of it (up to ~8 cm up, for the top box of a stack seen from below its top), and
-    its yaw cannot be measured from a world-axis extent; rebuilt upright at yaw 0, a stack turned
-    toward a ball took the strike on its narrow end and did not tip."""
-    lost: bool = True
-    """A box last seen moving more than ``motion.carry_on`` s before ``t_k`` (out of view,
-    or seen only in partial views since) is taken to have come to rest where the carry-on
-    left it: dropped onto the support below, lying on its largest face, and answered
-    ``uncertain``. Its velocity was fitted mid-fall or mid-tumble, and boxes stop within a
-    second of landing; restarted with that velocity at every later ``t_k``, a fallen block
-    was answered "moving 0.3-1 m" for the rest of the episode while it lay still (block ages
-    to 7 s). A sphere keeps its velocity (it rolls on): taken at rest, the stack's ball lost
-    from view on its way in was answered resting short of the stack it struck (training
-    errors of the standing target's still answers rose from 0.07 to 1.9 m)."""
-    landing: bool = True
-    """A box seen falling at ``t_k`` (tracked downward faster than ``motion.land_speed``, and
-    not lost) is taken to come to rest where it lands: carried on at its planar velocity
-    until its centre would reach its lowest resting height under gravity
-    (:func:`~pss_drake.motion.landing_time`), dropped onto the support below there, lying on
-    its largest face, and answered ``uncertain``. Its velocity is that of a topple or a fall
-    (a slab's centroid swinging about its bottom edge), which the landing ends; restarted
-    with it, a toppling slab seen at 2.8 m/s, 0.25 m up, slid 1.25 m in the rollouts where it
-    came to rest 0.02 m on (the largest training error of the dominoes' moving answers, 1.1 m;
-    the next was 0.71 m)."""
+    its yaw cannot be measured from a world-axis extent (rebuilt upright at yaw 0, a stack
+    turned toward a ball would take the strike on its narrow end and not tip)."""
     grounded_height: float = 0.1
     """An object at rest on the floor whose centre is within this of its lowest resting
     height (a box on its largest face, or near it; a sphere on the floor) has nothing left
     to fall: asleep through every rollout it is answered ``grounded``, not ``secure``, m. A
     standing domino or a block on a stack still holds its fall; debris does not."""
-    separate: bool = True
-    """Push apart rebuilt objects that start interpenetrating by more than
-    ``separation_tolerance`` before the rollouts (:func:`_separate`). Tracks
-    are sampled at different times, carried on, and started back along their velocities
-    (:func:`_lagged_start`), so two rebuilt objects may start inside each other, and MuJoCo's
-    contact solver then throws them apart: at ``t_k`` = 4 s of calibration trajectory 85 the
-    stack's target, falling at 0.85 m/s past a block started 0.15 s back along its 1.2 m/s
-    slide, left at 4.6 m/s in all six hypotheses (11 m in 2.5 s). Of the 4108 object answers
-    of the 60 stack training trajectories, 69 moved an object more than 1 m/s faster than
-    anything was measured moving, and they set the widest stack sigma rows (the target's
-    moving and lost rows, 4.5 and 5.1 m). On alone, and recalibrated, the rows shrink
-    (4.5 -> 3.9 m and 5.1 -> 4.3 m) but ``pss`` is hit in 11 stack configurations of the
-    benchmark (``docs/experiments.md``, 2026-12-24): the thrown-out target had made the early
-    answers' disks wide, and without it the answer at ``t_k`` = 2 s, a mean of rollouts
-    whose perturbed ball glances off the stack, lets the robot walk up to it before the
-    strike. So it goes with :attr:`report_hypotheses` and :attr:`nominal_hypothesis`, which
-    keep that strike in the occupancy; the three are on together in the shipped world model
-    and calibration (turn one off and the shipped calibration no longer fits the answers)."""
-    nominal_hypothesis: bool = True
-    """Make the first hypothesis the unperturbed one (the inventory's masses, the middle of
-    the friction range, the measured speeds and headings). At ``t_k`` = 2 s
-    of ``stack_05`` pose 0 (the ball 2.3 m from the stack, rolling in at 1.37 m/s) the
-    unperturbed rollout topples the target (0.5-0.6 m in 2.5 s), while five of the six
-    perturbed ones, whose ball is turned by up to a few degrees and whose masses vary by
-    half, glance off the stack, and a mean of them keeps the target in place."""
-    report_hypotheses: bool = True
-    """Give each object's displacements with the hypotheses they are the mean of
-    (``hypotheses``), so that the occupancy keeps their spread ``d_j``. A mean carries none
-    of the spread: at
-    ``t_k`` = 2 s of ``stack_08`` pose 0, 13 of 24 single-hypothesis rollouts toppled the
-    target by 0.4-1.3 m, and their mean moved it 4 cm."""
     separation_tolerance: float = 0.005
     """Penetration left to the contact solver, m (its soft contacts resolve this much gently)."""
     separation_passes: int = 20
@@ -351,8 +305,8 @@ class RolloutConfig:
     """Objects at rest one above the other (footprints overlapping) with a vertical gap up to
     this belong to one touching group even where they do not touch in the rebuild, m. A partial
     view biases an upper box's centroid upward, so it may start a few cm above the box that
-    holds it (more than ``snap_tolerance``); left in a group of its own, it stayed asleep in
-    mid-air when the box below was struck away, and was answered ``secure``."""
+    holds it (more than ``snap_tolerance``); in a group of its own, it would stay asleep in
+    mid-air when the box below is struck away, and be answered ``secure``."""
     seed: int = 0x5EED
     """Mixed with ``t_k`` to seed the hypotheses."""
     motion: MotionConfig = field(default_factory=MotionConfig)
@@ -613,7 +567,7 @@ def _poses(
     rebuilt objects, and which of them start at their placed pose (n,) bool.
 
     An object that has not moved (:func:`_unmoved`) starts at its placed pose. A ``dropped``
-    box (n,) bool (:attr:`RolloutConfig.lost`) lies on its largest face. Any other is
+    box (n,) bool (:func:`_lost`, :func:`_landing`) lies on its largest face. Any other is
     upright at yaw 0, except a box whose centre is too low to stand upright: it lies in the
     resting orientation whose half height is closest to its centre's height. Then, lowest
     first, slow objects near a support (the floor, or the top of an object below whose
@@ -697,7 +651,10 @@ def _separate(
     """Push apart the rebuilt objects (free ``bodies``, inventory order) that start
     interpenetrating by more than :attr:`RolloutConfig.separation_tolerance`, moving their
     start positions (``model.qpos0``, which ``mj_resetData`` restores) along the contact
-    normal; returns the start centres (n, 3).
+    normal; returns the start centres (n, 3). Tracks are sampled at different times, carried
+    on and started back along their velocities (:func:`_lagged_start`), so two rebuilt
+    objects may start inside each other; left to it, MuJoCo's contact solver throws them
+    apart, faster than anything was measured moving.
 
     ``give_way`` (n,) ranks who moves: of an overlapping pair the object of the higher rank
     moves alone, two of one rank share the push, and two of rank 0 (objects rebuilt where the
@@ -822,10 +779,14 @@ def _lost(
     inventory: Sequence[SceneObject], ages: np.ndarray, velocities: np.ndarray, cfg: RolloutConfig
 ) -> np.ndarray:
     """Which objects (n,) bool are boxes last seen (``ages``, :func:`_ages`) moving more
-    than ``motion.carry_on`` s before ``t_k`` (:attr:`RolloutConfig.lost`)."""
+    than ``motion.carry_on`` s before ``t_k``: taken to have come to rest where the carry-on
+    left them, dropped onto the support below and answered ``uncertain``. Their velocity was
+    fitted mid-fall or mid-tumble, and boxes stop within a second of landing; restarted with
+    it at every later ``t_k``, a fallen block would be answered moving while it lies still.
+    A sphere keeps its velocity: it rolls on."""
     boxes = np.array([o.shape == "box" for o in inventory])
     stale = ages > cfg.motion.carry_on + SAME_TIME
-    return stale & boxes & ~_at_rest(velocities, cfg) & cfg.lost
+    return stale & boxes & ~_at_rest(velocities, cfg)
 
 
 def _landing(
@@ -835,14 +796,17 @@ def _landing(
     lost: np.ndarray,
     cfg: RolloutConfig,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Which objects (n,) bool are boxes seen falling (not ``lost``) that are taken to rest
-    where they land (:attr:`RolloutConfig.landing`), and where that is (n, 3): the latest
-    sample carried on at its planar velocity until it lands (others: ``latest``). A box
-    without known extents has no landing height and is rolled out as it is."""
+    """Which objects (n,) bool are boxes seen falling (tracked downward faster than
+    ``motion.land_speed``, not ``lost``) that are taken to rest where they land, and where
+    that is (n, 3): the latest sample carried on at its planar velocity until its centre
+    would reach its lowest resting height under gravity
+    (:func:`~pss_drake.motion.landing_time`); others: ``latest``. Such a box is dropped onto
+    the support below there, lying on its largest face, and answered ``uncertain``: its
+    velocity is that of a topple or a fall, which the landing ends, and restarted with it a
+    toppling slab would slide on across the floor. A box without known extents has no
+    landing height and is rolled out as it is."""
     where = np.array(latest, dtype=float)
     speed = cfg.motion.land_speed
-    if not cfg.landing or speed is None:
-        return np.zeros(len(inventory), bool), where
     fall = np.array(
         [
             landing_time(float(c[2]), float(v[2]), o, cfg.motion) if o.shape == "box" else np.inf
@@ -878,8 +842,8 @@ def _lagged_start(
     (``latest``, ``ages`` s before it, :func:`_ages`), carried on at its planar velocity
     for up to ``motion.carry_on`` s
     (:func:`~pss_drake.motion.reference_centre`). Carried on in a straight line, a ball last
-    seen 0.75 s before, rolling into a domino, was put on the far side of it, and the domino
-    it had struck was answered "still". So the rollout starts ``lag`` s before ``t_k`` (the
+    seen rolling into a domino may be put on the far side of it, and the domino it struck
+    answered "still". So the rollout starts ``lag`` s before ``t_k`` (the
     longest carry of a moving object, at most ``carry_on``), with each moving object back
     along its velocity from its latest sample, so that it passes that sample when it was
     taken, and runs through the lag before the answer's times: the carry-on goes through the
@@ -926,11 +890,10 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
     model = _build_model(inventory, centres, quats, cfg)
     data = mujoco.MjData(model)
     bodies = np.array([model.body(obj.object_id).id for obj in inventory])
-    if cfg.separate:
-        # Moving objects (carried on, started back along their velocities) give way to
-        # objects at rest, and those to objects rebuilt where the scene placed them.
-        rank = np.where(unmoved, 0, np.where(_at_rest(velocities, cfg), 1, 2))
-        centres = _separate(model, data, bodies, rank, cfg)
+    # Moving objects (carried on, started back along their velocities) give way to objects
+    # at rest, and those to objects rebuilt where the scene placed them.
+    rank = np.where(unmoved, 0, np.where(_at_rest(velocities, cfg), 1, 2))
+    centres = _separate(model, data, bodies, rank, cfg)
     grounded = _grounded(inventory, centres, half, cfg)
     at_rest, groups = _sleep_at_rest(
         model, data, bodies, _at_rest(velocities, cfg), centres, half, cfg
@@ -952,7 +915,7 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
         friction = rng.uniform(*cfg.friction)
         speed = 1.0 + rng.normal(0.0, cfg.speed_sigma, size=n)
         heading = rng.normal(0.0, cfg.heading_sigma, size=n)
-        if cfg.nominal_hypothesis and h == 0:  # drawn all the same: the others' draws stay
+        if h == 0:  # unperturbed; drawn all the same, so the others' draws stay
             factor, friction = np.ones(n), 0.5 * sum(cfg.friction)
             speed, heading = np.ones(n), np.zeros(n)
         model.body_mass[:] = mass0
@@ -995,11 +958,10 @@ def _rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dic
             "attachment_state": str(states[i]),
             "displacements": np.column_stack([dt, mean[:, i]]).round(4).tolist(),
             "motion": f"mean of {cfg.n_hypotheses} MuJoCo rollouts",
-        }
-        if cfg.report_hypotheses:
-            answer["hypotheses"] = [
+            "hypotheses": [
                 np.column_stack([dt, each[h, :, i]]).round(4).tolist()
                 for h in range(cfg.n_hypotheses)
-            ]
+            ],
+        }
         answers.append(answer)
     return answers

@@ -42,16 +42,16 @@ contact dimension 3, so the balls roll freely)."""
 class RouteConfig:
     """Case-generation rules shared by the route scenarios.
 
-    Horizon, case counts and speed ranges are the authors' benchmark (REFERENCE.md); the
-    acceptance and timing rules are this generator's choices.
+    Horizon, case counts and speed ranges are the authors' benchmark; the acceptance and
+    timing rules are this generator's choices.
     """
 
     n_cases: int = 10
-    """Base cases per scenario (REFERENCE)."""
+    """Base cases per scenario (authors)."""
     n_benign: int = 2
-    """Benign controls among them (REFERENCE)."""
+    """Benign controls among them (authors)."""
     horizon: float = 14.0
-    """Episode length, s (REFERENCE)."""
+    """Episode length, s (authors)."""
     physics_dt: float = 0.004
     """Physics step, s; a divisor of the 0.02 s control period."""
     robot_speed: tuple[float, float] = (0.61, 0.70)

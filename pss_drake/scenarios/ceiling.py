@@ -2,10 +2,10 @@
 
 The scene (``models/ceiling_room.xml``) is a room along the route (back wall at y = 1.9 m with
 skirting, a far wall, a cabinet near (3.7, 1.3), a side table) and a ceiling panel
-1.16 x 0.46 x 0.076 m, 3.2 kg, about 2 m up, its long axis across the route (REFERENCE.md).
-It hangs from two steel hanger rods 0.6 m long, each on a universal joint at its ceiling
-mount (bending stiffness and damping), and bolted to a support point of the panel's top
-face (+-0.49 m along its length) through an equality ``weld``.
+1.16 x 0.46 x 0.076 m, 3.2 kg, about 2 m up, its long axis across the route (the authors'
+fixture). It hangs from two steel hanger rods 0.6 m long, each on a universal joint at its
+ceiling mount (bending stiffness and damping), and bolted to a support point of the panel's
+top face (+-0.49 m along its length) through an equality ``weld``.
 
 Hidden physics (:class:`SupportDamage`, a :class:`~pss_drake.mujoco_world.WorldProcess`):
 each support accumulates load-driven damage (the authors' benchmark)::
@@ -60,43 +60,43 @@ ACROSS_ROUTE_YAW = np.pi / 2
 
 @dataclass(frozen=True)
 class CeilingConfig:
-    """Scenario constants. Values marked (REFERENCE) are the authors' benchmark figures
-    (REFERENCE.md, "Ceiling fixture"); the others are this model's choices."""
+    """Scenario constants. Values marked (authors) are the authors' benchmark figures;
+    the others are this model's choices."""
 
     # -- the fixture ------------------------------------------------------------------
     panel_size: tuple[float, float, float] = (1.16, 0.46, 0.076)
-    """Full extents (length, width, thickness), m (REFERENCE)."""
+    """Full extents (length, width, thickness), m (authors)."""
     panel_mass: float = 3.2
-    """kg (REFERENCE)."""
+    """kg (authors)."""
     panel_height: tuple[float, float] = (1.95, 2.05)
-    """Range of the panel centre's height, m (REFERENCE: ~2 m up, 1.95-2.05)."""
+    """Range of the panel centre's height, m (authors: ~2 m up, 1.95-2.05)."""
     support_offset: float = 0.49
-    """Support points at +- this along the panel's length, m (REFERENCE)."""
+    """Support points at +- this along the panel's length, m (authors)."""
     mount_height: float = 0.6
-    """Ceiling mounts this far above the support points (hanger rod length), m (REFERENCE)."""
+    """Ceiling mounts this far above the support points (hanger rod length), m (authors)."""
     panel_y: float = 0.0
     """Lateral position of the panel centre, m (across the route)."""
     yaw_jitter: float = np.radians(3.0)
     """Yaw about 'across the route' (long axis along y) ~ U(+-this), rad."""
 
-    # -- damage (REFERENCE) --------------------------------------------------------------
+    # -- damage (authors) ----------------------------------------------------------------
     lifetime: tuple[float, float] = (15.0, 3.0)
-    """Support lifetimes (left, right), s (REFERENCE: about 15 s and 3 s)."""
+    """Support lifetimes (left, right), s (authors: about 15 s and 3 s)."""
     lifetime_jitter: tuple[float, float] = (0.97, 1.03)
-    """Per-support factor ~ U(range) (REFERENCE)."""
+    """Per-support factor ~ U(range) (authors)."""
     case_scale: tuple[float, float] = (0.94, 1.12)
-    """Per-case factor on both lifetimes ~ U(range) (REFERENCE)."""
+    """Per-case factor on both lifetimes ~ U(range) (authors)."""
     benign_factor: float = 1000.0
-    """Lifetime factor of benign cases (REFERENCE): the fixture stays secure."""
+    """Lifetime factor of benign cases (authors): the fixture stays secure."""
     soften_damage: float = 0.3
-    """A support softens above this damage (REFERENCE)."""
+    """A support softens above this damage (authors)."""
     release_damage: float = 1.0
-    """A support releases at this damage (REFERENCE)."""
+    """A support releases at this damage (authors)."""
     sway_torque: float = 0.1
     """Amplitude of the periodic torque about the panel's long axis while both supports
-    hold, N m (REFERENCE)."""
+    hold, N m (authors)."""
     sway_frequency: float = 3.1
-    """Hz (REFERENCE)."""
+    """Hz (authors)."""
 
     # -- support mechanics (this model) -------------------------------------------------
     mount_stiffness: float = 100.0
@@ -117,26 +117,26 @@ class CeilingConfig:
     # -- cases ------------------------------------------------------------------------
     n_cases: int = 10
     n_benign: int = 2
-    """(REFERENCE: 8 hazardous and 2 benign of 10)."""
+    """(authors: 8 hazardous and 2 benign of 10)."""
     horizon: float = 20.0
-    """Episode length, s (REFERENCE)."""
+    """Episode length, s (authors)."""
     physics_dt: float = 0.002
-    """s (REFERENCE)."""
+    """s (authors)."""
     robot_speed: tuple[float, float] = (0.41, 0.47)
-    """Nominal robot speed range, m/s (REFERENCE)."""
+    """Nominal robot speed range, m/s (authors)."""
     hazard_x: tuple[float, float] = (0.95, 1.36)
-    """Range of the panel centre's x, m (REFERENCE)."""
+    """Range of the panel centre's x, m (authors)."""
     start_x: tuple[float, float] = (-1.47, -0.90)
-    """Range of the robot's start x, m (REFERENCE); start_x and speed are chosen together
+    """Range of the robot's start x, m (authors); start_x and speed are chosen together
     so the robot arrives under the panel when it reaches the route."""
     nominal_lag: float = 0.4
     """Distance lag of the nominal start, s: the nominal controller approaches v_ref with
-    time constant 1 / 2.5 s (DESIGN.md), so after t s of walking it has covered
+    time constant 1 / 2.5 s, so after t s of walking it has covered
     ~v_ref (t - 0.4) m."""
     first_release_window: tuple[float, float] = (3.0, 3.6)
     second_release_window: tuple[float, float] = (5.8, 6.8)
     route_window: tuple[float, float] = (6.3, 7.3)
-    """Timeline windows of hazardous cases, s (REFERENCE); a drawn case outside them, or
+    """Timeline windows of hazardous cases, s (authors); a drawn case outside them, or
     whose panel does not end on the route, is redrawn."""
     debris_half_width: float = 0.8
     """A hazardous case's panel must come to rest with its centre within |y| <= this, m,"""

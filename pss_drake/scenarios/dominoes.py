@@ -40,46 +40,46 @@ TEMPLATE = "dominoes.xml"
 
 @dataclass(frozen=True)
 class DominoesConfig(RouteConfig):
-    """Scenario constants. Values marked (REFERENCE) are the authors' benchmark figures
-    (REFERENCE.md, "Dominoes"); the others are this model's choices."""
+    """Scenario constants. Values marked (authors) are the authors' benchmark figures;
+    the others are this model's choices."""
 
     physics_dt: float = 0.004
-    """s (REFERENCE: 0.004 or 0.002; 0.004 gives the same chain as 0.002 here)."""
+    """s (authors: 0.004 or 0.002; 0.004 gives the same chain as 0.002 here)."""
     robot_speed: tuple[float, float] = (0.61, 0.71)
-    """m/s (REFERENCE)."""
+    """m/s (authors)."""
     start_x: tuple[float, float] = (-1.25, -0.27)
-    """m (REFERENCE)."""
+    """m (authors)."""
     hazard_x: tuple[float, float] = (1.11, 1.45)
-    """Where the last slab lands on the route, m (REFERENCE): the chain's x."""
+    """Where the last slab lands on the route, m (authors): the chain's x."""
     hazard_y: tuple[float, float] = (0.55, 0.65)
     """y of the last slab's centre, m: its route-side face stays outside the route band and,
     fallen, it reaches well past the route's far side (y = hazard_y - H < -0.4)."""
     n_slabs: tuple[int, int] = (2, 4)
-    """Slabs in the chain, inclusive (REFERENCE)."""
+    """Slabs in the chain, inclusive (authors)."""
     slab_width: float = 0.24
-    """Along the route (x), m (REFERENCE)."""
+    """Along the route (x), m (authors)."""
     slab_thickness: float = 0.10
-    """Along the chain (y), m (REFERENCE)."""
+    """Along the chain (y), m (authors)."""
     slab_height: tuple[float, float] = (1.05, 1.20)
-    """H, m (REFERENCE)."""
+    """H, m (authors)."""
     slab_density: float = 550.0
-    """kg/m^3, wood: 14-16 kg a slab (REFERENCE)."""
+    """kg/m^3, wood: 14-16 kg a slab (authors)."""
     slab_friction: float = 0.6
     """Wood on wood (MuJoCo uses the larger coefficient of a pair: 1 on the floor)."""
     spacing_ratio: tuple[float, float] = (0.61, 0.65)
-    """Centre-to-centre spacing of neighbouring slabs over H (REFERENCE)."""
+    """Centre-to-centre spacing of neighbouring slabs over H (authors)."""
     gap_ratio: float = 1.3
     """A benign control's gap: one spacing becomes this times H, more than a fallen slab
     reaches."""
     ball_radius: tuple[float, float] = (0.12, 0.13)
-    """m (REFERENCE)."""
+    """m (authors)."""
     ball_density: float = 3000.0
-    """kg/m^3, stone: 20-27 kg (REFERENCE)."""
+    """kg/m^3, stone: 20-27 kg (authors)."""
     ball_friction: float = 0.6
     ball_speed: tuple[float, float] = (0.91, 1.08)
-    """m/s (REFERENCE)."""
+    """m/s (authors)."""
     lead: tuple[float, float] = (2.2, 2.7)
-    """The ball touches the first slab this long after the start, s (REFERENCE)."""
+    """The ball touches the first slab this long after the start, s (authors)."""
     max_delay: float = 2.5
     """The chain takes up to ~0.7 s a slab: the last one must reach the route within this
     long after the ball's impact, s."""

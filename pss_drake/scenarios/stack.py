@@ -47,27 +47,27 @@ TARGET = "target"
 
 @dataclass(frozen=True)
 class StackConfig(RouteConfig):
-    """Scenario constants. Values marked (REFERENCE) are the authors' benchmark figures
-    (REFERENCE.md, "Stack"); the others are this model's choices."""
+    """Scenario constants. Values marked (authors) are the authors' benchmark figures;
+    the others are this model's choices."""
 
     physics_dt: float = 0.004
-    """s (REFERENCE)."""
+    """s (authors)."""
     robot_speed: tuple[float, float] = (0.61, 0.70)
-    """m/s (REFERENCE)."""
+    """m/s (authors)."""
     start_x: tuple[float, float] = (-1.66, -0.43)
-    """m (REFERENCE)."""
+    """m (authors)."""
     hazard_x: tuple[float, float] = (0.96, 1.37)
-    """Where the debris lands on the route, m (REFERENCE); the stack stands about 0.5 m
+    """Where the debris lands on the route, m (authors); the stack stands about 0.5 m
     farther along x (it falls toward -x)."""
     hazard_y: tuple[float, float] = (0.65, 0.82)
-    """y of the stack, m (REFERENCE); raised per case where needed for ``route_clearance``."""
+    """y of the stack, m (authors); raised per case where needed for ``route_clearance``."""
     route_clearance: float = 0.01
     """The standing stack's footprint stays this far outside the route band, m."""
     n_blocks: tuple[int, int] = (2, 4)
-    """Boxes in the stack, inclusive (REFERENCE)."""
+    """Boxes in the stack, inclusive (authors)."""
     base_block: tuple[float, float, float] = (0.43, 0.16, 0.24)
     """Bottom box, full extents in the stack's frame (long side along the face the ball
-    strikes), m (REFERENCE size; at the bottom by this model's choice: narrow across the
+    strikes), m (authors' size; at the bottom by this model's choice: narrow across the
     push, it tips rather than slides)."""
     upper_blocks: tuple[tuple[float, float, float], ...] = (
         (0.39, 0.34, 0.44),
@@ -75,33 +75,33 @@ class StackConfig(RouteConfig):
         (0.32, 0.31, 0.36),
     )
     """Boxes drawn (without repetition, in random order) for the rest of the stack, full
-    extents in the stack's frame, m (REFERENCE sizes, longer side along the struck face)."""
+    extents in the stack's frame, m (authors' sizes, longer side along the struck face)."""
     size_jitter: float = 0.05
     """Each extent is scaled by U(1 -+ this)."""
     block_density: float = 15.8
-    """kg/m^3: empty cardboard boxes (REFERENCE masses over volumes: 15.7-15.9)."""
+    """kg/m^3: empty cardboard boxes (authors' masses over volumes: 15.7-15.9)."""
     block_friction: float = 0.5
     """Cardboard on cardboard (MuJoCo uses the larger coefficient of a pair: 1 on the floor)."""
     target_radius: float = 0.178
-    """m (REFERENCE)."""
+    """m (authors)."""
     target_mass: float = 0.73
-    """kg (REFERENCE)."""
+    """kg (authors)."""
     target_friction: float = 0.5
     ball_radius: float = 0.15
-    """m (REFERENCE)."""
+    """m (authors)."""
     ball_mass: float = 1.69
-    """kg (REFERENCE)."""
+    """kg (authors)."""
     ball_friction: float = 0.2
-    """Low friction (REFERENCE: "low friction"); imposed on the ball's contacts by priority."""
+    """Low friction (authors: "low friction"); imposed on the ball's contacts by priority."""
     ball_speed: tuple[float, float] = (1.14, 1.39)
-    """m/s (REFERENCE)."""
+    """m/s (authors)."""
     lead: tuple[float, float] = (2.7, 3.5)
-    """The ball touches the stack this long after the start, s (REFERENCE)."""
+    """The ball touches the stack this long after the start, s (authors)."""
     ball_offset: float = 0.05
     """The ball's line runs this far beyond the stack's centre (away from the route), m."""
     benign_shift: float = 0.65
     """A benign control's ball runs this much farther from the route and misses, m
-    (REFERENCE)."""
+    (authors)."""
     stack_yaw: float = -0.6
     """Rotation of the stack about z, rad: the struck face's normal points to +x and away
     from the route, so the push has a component toward the route."""
