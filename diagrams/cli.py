@@ -61,6 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from pss_drake import use_headless_gl
+
+    use_headless_gl()  # before anything imports mujoco
     args = build_parser().parse_args(argv)
     if getattr(args, "_missing", None):
         print(f"pss-drake: this command is not available: {args._missing}", file=sys.stderr)

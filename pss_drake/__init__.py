@@ -1,8 +1,9 @@
 """pss-drake: Predictive Semantic Safety for a legged robot.
 
 The package root holds the method itself, framework-free (numpy, and mujoco where a world model
-needs it). Drake systems live in :mod:`pss_drake.systems`, diagram builders and the CLI in
-:mod:`pss_drake.diagrams`. Nothing under this package root imports pydrake.
+needs it). Drake systems live in :mod:`pss_drake.systems`, diagram builders in
+:mod:`pss_drake.diagrams` and the command line in :mod:`pss_drake.diagrams.cli`. Nothing under
+this package root imports pydrake, and importing it changes nothing outside it.
 """
 
 import os
@@ -12,18 +13,18 @@ __version__ = "0.1.0"
 
 HEADLESS_GL = "egl"
 """The OpenGL backend MuJoCo's renderer gets on a Linux machine without a display (see
-:func:`default_headless_gl`)."""
+:func:`use_headless_gl`)."""
 
 
-def default_headless_gl(environ=os.environ, platform: str = sys.platform) -> str | None:
+def use_headless_gl(environ=os.environ, platform: str = sys.platform) -> str | None:
     """Choose MuJoCo's headless OpenGL backend where the default one cannot work.
 
-    MuJoCo picks its OpenGL backend from ``MUJOCO_GL`` when it is first imported; unset, it is
-    GLFW, which needs a display, and the camera's first frame then fails. On Linux with neither
-    ``DISPLAY`` nor ``WAYLAND_DISPLAY`` set this sets ``MUJOCO_GL`` to :data:`HEADLESS_GL` and
-    returns it; a backend the user chose (``MUJOCO_GL`` set, even to another value) is kept,
-    and elsewhere nothing changes (None). It only helps if it runs before ``import mujoco``,
-    which is why the package root calls it.
+    MuJoCo reads ``MUJOCO_GL`` once, when it is first imported; unset, it uses GLFW, which needs
+    a display, and the camera's first frame then fails. On Linux with neither ``DISPLAY`` nor
+    ``WAYLAND_DISPLAY`` set this sets ``MUJOCO_GL`` to :data:`HEADLESS_GL` and returns it; a
+    backend the user chose (``MUJOCO_GL`` set, even to another value) is kept, and elsewhere
+    nothing changes (None). Call it before anything imports mujoco: the ``pss-drake`` command
+    does so first thing, and a notebook on a headless machine does it in its first cell.
     """
     if "MUJOCO_GL" in environ or not platform.startswith("linux"):
         return None
@@ -31,6 +32,3 @@ def default_headless_gl(environ=os.environ, platform: str = sys.platform) -> str
         return None
     environ["MUJOCO_GL"] = HEADLESS_GL
     return HEADLESS_GL
-
-
-default_headless_gl()

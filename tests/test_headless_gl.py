@@ -1,13 +1,13 @@
-"""The package root picks MuJoCo's headless OpenGL backend only where the default cannot work."""
+"""use_headless_gl picks MuJoCo's headless OpenGL backend only where the default cannot work."""
 
 import pytest
 
-from pss_drake import HEADLESS_GL, default_headless_gl
+from pss_drake import HEADLESS_GL, use_headless_gl
 
 
 def test_linux_without_a_display_gets_egl():
     environ = {"HOME": "/root"}
-    assert default_headless_gl(environ, "linux") == HEADLESS_GL == "egl"
+    assert use_headless_gl(environ, "linux") == HEADLESS_GL == "egl"
     assert environ["MUJOCO_GL"] == "egl"
 
 
@@ -24,5 +24,5 @@ def test_linux_without_a_display_gets_egl():
 )
 def test_a_chosen_backend_a_display_or_another_platform_is_left_alone(environ, platform):
     before = dict(environ)
-    assert default_headless_gl(environ, platform) is None
+    assert use_headless_gl(environ, platform) is None
     assert environ == before
