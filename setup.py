@@ -1,6 +1,6 @@
 """Package discovery for pss-drake's folder layout; the metadata lives in pyproject.toml.
 
-Three top-level folders are subpackages of ``pss_drake`` (DESIGN.md, "Layers and folders"):
+Three top-level folders are subpackages of ``pss_drake`` (the layers of the README's layout):
 ``systems/`` is ``pss_drake.systems``, ``diagrams/`` is ``pss_drake.diagrams`` and ``models/``
 is ``pss_drake.models``. Every package below each folder is found, so a new subpackage ships
 without a listing to update.

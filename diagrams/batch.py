@@ -22,6 +22,8 @@ from tqdm import tqdm
 
 from pss_drake.scenarios.base import N_POSES, CaseSpec
 
+from .methods import MethodSpec, method
+
 RESULTS_FILE = "results.jsonl"
 EPISODES_PER_WORKER = 25
 """A local worker process is replaced after this many episodes (bounded memory); with one
@@ -39,37 +41,35 @@ def runs_in_process(workers: int, pending: int, limit: int = EPISODES_PER_WORKER
 
 @dataclass(frozen=True)
 class Configuration:
-    """One episode to run: a base case, a pose variation, a method, and for a calibrated
-    method the calibration file to use instead of the shipped one (None: the shipped one)."""
+    """One episode to run: a base case, a pose variation and a method
+    (:class:`~pss_drake.diagrams.methods.MethodSpec`)."""
 
     case: CaseSpec
     pose_index: int
-    method: str
-    calibration: str | None = None
+    method: MethodSpec
 
     @property
     def key(self) -> tuple[str, str]:
-        return (f"{self.case.case_id}_p{self.pose_index}", self.method)
+        return (f"{self.case.case_id}_p{self.pose_index}", self.method.name)
 
 
 def configurations(
     cases: Iterable[CaseSpec],
-    methods: Iterable[str],
+    methods: Iterable[MethodSpec | str],
     poses: int = N_POSES,
     calibration: str | Path | None = None,
 ) -> list[Configuration]:
-    """Every (case, pose, method); ``calibration`` (a file) goes to the calibrated methods
-    (:data:`~pss_drake.diagrams.methods.CALIBRATED_METHODS`), the others need none."""
-    from pss_drake.diagrams.methods import CALIBRATED_METHODS
-
-    methods = list(methods)
-    path = None if calibration is None else str(calibration)
-    return [
-        Configuration(c, p, m, path if m in CALIBRATED_METHODS else None)
-        for c in cases
-        for p in range(poses)
-        for m in methods
-    ]
+    """Every (case, pose, method), methods given as specs or registered names;
+    ``calibration`` (a file) replaces the calibration of the methods that have one
+    (:meth:`~pss_drake.diagrams.methods.MethodSpec.with_calibration`), the others need
+    none."""
+    specs = [method(m) for m in methods]
+    names = [s.name for s in specs]
+    if len(set(names)) != len(names):
+        raise ValueError(f"two methods share a name: {names}")
+    if calibration is not None:
+        specs = [s.with_calibration(str(calibration)) if s.calibrated else s for s in specs]
+    return [Configuration(c, p, s) for c in cases for p in range(poses) for s in specs]
 
 
 def read_rows(directory: Path) -> list[dict]:
@@ -114,7 +114,7 @@ def _row_without_result(config: Configuration, **fields) -> dict:
         "scenario": case.scenario,
         "hazardous": case.hazardous,
         "pose_index": config.pose_index,
-        "method": config.method,
+        "method": config.method.name,
         "seed": case.seed,
         "safe": None,
         **fields,
@@ -138,28 +138,20 @@ def unavailable_row(config: Configuration, reason: str) -> dict:
 def run_configuration(config: Configuration) -> dict:
     """Run one episode in this process; any exception becomes an error row."""
     try:
-        from pss_drake.diagrams.episode import run_episode
-        from pss_drake.diagrams.methods import build_method_episode
+        from pss_drake.diagrams.episode import build_episode, run_episode
 
-        episode = build_method_episode(
-            config.case,
-            config.method,
-            pose_index=config.pose_index,
-            calibration=config.calibration,
-        )
+        episode = build_episode(config.case, config.method, pose_index=config.pose_index)
         return _with_calibration(config, run_episode(episode))
     except Exception as error:  # noqa: BLE001 - every failure must become a row
         return _with_calibration(config, error_row(config, error))
 
 
 def _with_calibration(config: Configuration, row: dict) -> dict:
-    """``row`` with the calibration it was run with (:func:`calibration_label`), for a
-    calibrated method."""
-    from pss_drake.diagrams.methods import CALIBRATED_METHODS, calibration_label
-
-    if config.method in CALIBRATED_METHODS:
-        row = {**row, "calibration": calibration_label(config.calibration)}
-    return row
+    """``row`` with the calibration it was run with
+    (:meth:`~pss_drake.diagrams.methods.MethodSpec.calibration_label`), for a calibrated
+    method."""
+    label = config.method.calibration_label()
+    return row if label is None else {**row, "calibration": label}
 
 
 def _local(pending: list[Configuration], workers: int) -> Iterator[dict]:
@@ -216,10 +208,8 @@ def _ray(pending: list[Configuration], workers: int, address: str | None) -> Ite
 def _calibration_conflicts(rows: list[dict], configs: list[Configuration]) -> list[str]:
     """The calibrated methods whose rows in a folder were run with another calibration than
     these configurations' (rows of older versions, without the field, are not judged)."""
-    from pss_drake.diagrams.methods import CALIBRATED_METHODS, calibration_label
-
-    paths = {c.method: c.calibration for c in configs if c.method in CALIBRATED_METHODS}
-    wanted = {method: calibration_label(path) for method, path in paths.items()}
+    specs = {c.method.name: c.method for c in configs if c.method.calibrated}
+    wanted = {name: spec.calibration_label() for name, spec in specs.items()}
     held = {
         (r["method"], r["calibration"])
         for r in rows
@@ -230,6 +220,14 @@ def _calibration_conflicts(rows: list[dict], configs: list[Configuration]) -> li
         for method, label in held
         if label != wanted[method]
     )
+
+
+def _base_case(row: dict) -> str | None:
+    """The base case of a row (older rows only carry ``CASE_pN``)."""
+    if row.get("base_case"):
+        return row["base_case"]
+    case_id = row.get("case_id") or ""
+    return case_id.rsplit("_p", 1)[0] if "_p" in case_id else None
 
 
 class ResultsFolderError(ValueError):
@@ -246,20 +244,25 @@ def run_batch(
     progress: bool = True,
 ) -> dict:
     """Run every configuration without a finished row; return counts. Raises
-    :class:`ResultsFolderError` if ``out`` holds rows of cases generated from another seed
-    (base case ids repeat across seeds, so those rows would pass for these cases' own), or
+    :class:`ResultsFolderError` if ``out`` holds rows of one of these base case ids generated
+    from another seed (base case ids repeat across seeds, so those rows would pass for these
+    cases' own), or
     rows of a calibrated method run with another calibration (a row records its
-    calibration's :func:`~pss_drake.diagrams.methods.calibration_label`)."""
+    calibration's label)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rows = read_rows(out)
-    seeds = {c.case.seed for c in configs}
-    held = {r.get("seed") for r in rows} - seeds - {None}
+    seed_of = {c.case.case_id: c.case.seed for c in configs}
+    held = {
+        r["seed"]
+        for r in rows
+        if _base_case(r) in seed_of and r.get("seed") not in (None, seed_of[_base_case(r)])
+    }
     if held:
         raise ResultsFolderError(
             f"{out} holds rows of cases generated from seed(s) {sorted(held)}, and this"
-            f" run's come from {sorted(seeds)}; base case ids repeat across seeds, so use"
-            " another --out"
+            f" run's come from {sorted(set(seed_of.values()))}; base case ids repeat across"
+            " seeds, so use another --out"
         )
     conflicts = _calibration_conflicts(rows, configs)
     if conflicts:
@@ -273,13 +276,12 @@ def run_batch(
         if r.get("error") is None and r.get("unavailable") is None
     }
     pending = [c for c in configs if c.key not in done]
-    from pss_drake.diagrams.methods import unavailable_reason
-
-    reasons = {m: unavailable_reason(m) for m in {c.method for c in pending}}
-    unavailable = [c for c in pending if reasons[c.method] is not None]
+    specs = {c.method.name: c.method for c in pending}
+    reasons = {name: spec.unavailable() for name, spec in specs.items()}
+    unavailable = [c for c in pending if reasons[c.method.name] is not None]
     for config in unavailable:  # recorded, never silently skipped; rerun once available
-        append_row(out, unavailable_row(config, reasons[config.method]))
-    pending = [c for c in pending if reasons[c.method] is None]
+        append_row(out, unavailable_row(config, reasons[config.method.name]))
+    pending = [c for c in pending if reasons[c.method.name] is None]
     if executor == "local":
         rows = _local(pending, workers)
     elif executor == "ray":
@@ -299,3 +301,44 @@ def run_batch(
         "errors": errors,
         "results": str(out / RESULTS_FILE),
     }
+
+
+def fresh_seed_conflicts(case_seed: int) -> list[str]:
+    """Why cases generated from ``case_seed`` would not be fresh (empty: they are): scenario
+    ``k`` uses seed ``case_seed + k``, which must be none the calibration trajectories or the
+    world model's timing prior drew cases from."""
+    from pss_drake.calibration.trajectories import CALIBRATION_SEED, CALIBRATION_SEED_SPAN
+    from pss_drake.predictors.world_model import PRIOR_SEEDS
+    from pss_drake.scenarios.registry import SCENARIOS
+
+    calibration = range(CALIBRATION_SEED, CALIBRATION_SEED + CALIBRATION_SEED_SPAN)
+    conflicts = []
+    for k, name in enumerate(SCENARIOS):
+        seed = case_seed + k
+        if seed in calibration:
+            conflicts.append(
+                f"{name} would use seed {seed}, one the calibration trajectories draw cases"
+                f" from ({calibration.start}-{calibration.stop - 1})"
+            )
+        if seed in PRIOR_SEEDS:
+            conflicts.append(
+                f"{name} would use seed {seed}, one the world model's timing prior was fitted"
+                f" on {PRIOR_SEEDS}"
+            )
+    return conflicts
+
+
+def benchmark_cases(case_seed: int | None = None) -> list[CaseSpec]:
+    """The 30 committed base cases, or 30 fresh ones generated from ``case_seed`` (scenario
+    ``k`` from seed ``case_seed + k``, as the committed ones come from
+    :data:`~pss_drake.scenarios.registry.CASE_SEED`): a check that a figure holds beyond the
+    cases a change was made while looking at. ``ValueError`` for a seed whose cases are not
+    fresh (:func:`fresh_seed_conflicts`)."""
+    from pss_drake.scenarios.registry import generate_all, load_cases
+
+    if case_seed is None:
+        return load_cases()
+    conflicts = fresh_seed_conflicts(case_seed)
+    if conflicts:
+        raise ValueError(f"case seed {case_seed}: " + "; ".join(conflicts))
+    return generate_all(case_seed)

@@ -1,4 +1,4 @@
-"""``pss-drake bench filter``: per-tick latency of the Backup CBF filter (rows + QP).
+"""Per-tick latency of the Backup CBF filter (rows + QP).
 
 For 20, 80 and 160 rows, OSQP and DAQP, in the core (:class:`BackupCbfFilterCore.tick`) and
 through the Drake system (:class:`BackupCbfFilter`: inputs set, forced update, output read).
@@ -11,15 +11,13 @@ are recorded once and replayed identically for every backend and for the system,
 untimed warm-up pass (first OSQP workspace setups); each case is timed ``--repeat`` times and
 the pass with the lowest median is kept (other load on a shared machine only adds time).
 
-Prints a table of medians and p99s; with ``--json`` the last line is one JSON object
+``pss-drake bench filter`` prints a table of medians and p99s, or with ``--json`` the figures
 (``core_us_median_80``, ``core_us_p99_80``, ``system_us_median_80``, ``osqp_daqp_ratio_80``
 and the rest; ``core_*``/``system_*`` without a backend suffix are the default backend).
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import platform
 import sys
 import time
@@ -34,15 +32,15 @@ from pss_drake.occupancy import Occupancy
 from pss_drake.qp import QpConfig
 
 ROW_TARGETS = (20, 80, 160)
-"""Rows per tick benchmarked (issue 3: 20, 80 and 160)."""
+"""Rows per tick benchmarked."""
 BACKENDS = ("osqp", "daqp")
 DEFAULT_BACKEND = QpConfig().backend
 PERIOD = 0.02
 """Filter period [s] (50 Hz)."""
 PREDICTION_PERIOD = 1.0
-"""Predictions are requested at 1 Hz (DESIGN)."""
+"""Predictions are requested at 1 Hz (the paper)."""
 NODE_STEP = 0.1
-"""Prediction node spacing [s] (ceiling forecasts at 0.1 s, REFERENCE)."""
+"""Prediction node spacing [s] (the paper's ceiling forecasts, at 0.1 s)."""
 EPISODE = 5.0
 """Length of one recorded episode [s]."""
 GOAL = np.array([4.0, 0.0])
@@ -194,18 +192,6 @@ def time_system(ticks: list[Tick], backend: str, repeat: int = 1) -> np.ndarray:
     return _quietest(passes)
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--json", action="store_true", help="end with one JSON object line")
-    parser.add_argument("--ticks", type=int, default=1000, help="timed ticks per case")
-    parser.add_argument("--seed", type=int, default=0, help="scene seed")
-    parser.add_argument(
-        "--repeat", type=int, default=3, help="timed passes per case; the quietest is kept"
-    )
-    parser.add_argument(
-        "--no-system", action="store_true", help="skip the Drake system timings (core only)"
-    )
-
-
 def _versions() -> dict:
     import daqp  # noqa: F401
     import osqp
@@ -222,23 +208,20 @@ def _versions() -> dict:
     return versions
 
 
-def main(args: argparse.Namespace) -> int:
+def bench(ticks: int, repeat: int, seed: int = 0, system: bool = True) -> tuple[dict, list]:
+    """Time the filter for every row target and backend (module docstring): the figures, and
+    per case ``(rows, backend, core_us, system_us, info)`` for a table."""
     from tqdm import tqdm
 
-    if args.ticks < 10 or args.repeat < 1:
-        print("pss-drake bench filter: --ticks must be ≥ 10 and --repeat ≥ 1", file=sys.stderr)
-        return 2
-    figures: dict = {
-        "ticks": args.ticks,
-        "repeat": args.repeat,
-        "default_backend": DEFAULT_BACKEND,
-    }
+    if ticks < 10 or repeat < 1:
+        raise ValueError(f"ticks must be >= 10 and repeat >= 1, got {ticks}, {repeat}")
+    figures: dict = {"ticks": ticks, "repeat": repeat, "default_backend": DEFAULT_BACKEND}
     table = []
     cases = [(rows, backend) for rows in ROW_TARGETS for backend in BACKENDS]
-    recorded = {rows: record_ticks(rows, args.ticks, args.seed + rows) for rows in ROW_TARGETS}
+    recorded = {rows: record_ticks(rows, ticks, seed + rows) for rows in ROW_TARGETS}
     for rows, backend in tqdm(cases, desc="bench filter", file=sys.stderr):
-        core_us, info = time_core(recorded[rows], backend, args.repeat)
-        system_us = None if args.no_system else time_system(recorded[rows], backend, args.repeat)
+        core_us, info = time_core(recorded[rows], backend, repeat)
+        system_us = time_system(recorded[rows], backend, repeat) if system else None
         key = f"{rows}_{backend}"
         figures[f"core_us_median_{key}"] = float(np.median(core_us))
         figures[f"core_us_p99_{key}"] = float(np.percentile(core_us, 99))
@@ -250,12 +233,12 @@ def main(args: argparse.Namespace) -> int:
         figures[f"qp_rows_median_{key}"] = info["qp_rows_median"]
         figures[f"intervened_fraction_{rows}"] = info["intervened_fraction"]
         solved = sum(n for s, n in info["statuses"].items() if s == FilterStatus.OK.value)
-        figures[f"fallback_ticks_{key}"] = args.ticks - solved
+        figures[f"fallback_ticks_{key}"] = ticks - solved
         table.append((rows, backend, core_us, system_us, info))
     for rows in ROW_TARGETS:
         for stat in ("median", "p99"):
             figures[f"core_us_{stat}_{rows}"] = figures[f"core_us_{stat}_{rows}_{DEFAULT_BACKEND}"]
-            if not args.no_system:
+            if system:
                 figures[f"system_us_{stat}_{rows}"] = figures[
                     f"system_us_{stat}_{rows}_{DEFAULT_BACKEND}"
                 ]
@@ -264,35 +247,4 @@ def main(args: argparse.Namespace) -> int:
         )
     figures["machine"] = f"{platform.machine()} {platform.processor() or ''}".strip()
     figures["versions"] = _versions()
-
-    print(
-        f"Backup CBF filter tick latency, {args.ticks} ticks per case, quietest of "
-        f"{args.repeat} passes (µs; rows + QP)"
-    )
-    header = f"{'rows':>12} {'backend':>7} {'core med':>9} {'core p99':>9}"
-    header += f" {'sys med':>9} {'sys p99':>9} {'QP rows':>8} {'fallback':>8}"
-    print(header)
-    for rows, backend, core_us, system_us, info in table:
-        rows_text = f"{info['rows_min']}–{info['rows_max']}"
-        line = f"{rows_text:>12} {backend:>7} {np.median(core_us):9.1f}"
-        line += f" {np.percentile(core_us, 99):9.1f}"
-        if system_us is not None:
-            line += f" {np.median(system_us):9.1f} {np.percentile(system_us, 99):9.1f}"
-        else:
-            line += f" {'-':>9} {'-':>9}"
-        line += f" {info['qp_rows_median']:8.0f} {figures[f'fallback_ticks_{rows}_{backend}']:8d}"
-        print(line)
-    for rows in ROW_TARGETS:
-        print(
-            f"{rows} rows: OSQP/DAQP median ratio {figures[f'osqp_daqp_ratio_{rows}']:.2f}, "
-            f"filter active on {figures[f'intervened_fraction_{rows}']:.0%} of ticks"
-        )
-    if args.json:
-        print(json.dumps(figures, sort_keys=True))
-    return 0
-
-
-if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    raise SystemExit(main(parser.parse_args()))
+    return figures, table

@@ -1,4 +1,4 @@
-"""``pss-drake bench locomotion``: how well the Go1 diagram walks, brakes and how fast it runs.
+"""How well the Go1 diagram walks, brakes and how fast it runs.
 
 Over random 20 s command sequences (|v| <= 0.6 m/s, forward half-plane relative to the
 heading, heading changes, hard brakes from 0.5-0.6 m/s) the benchmark measures:
@@ -16,8 +16,6 @@ heading, heading changes, hard brakes from 0.5-0.6 m/s) the benchmark measures:
 
 from __future__ import annotations
 
-import argparse
-import json
 from dataclasses import dataclass
 
 import numpy as np
@@ -74,6 +72,8 @@ def episode_metrics(log: WalkLog, profile: CommandProfile) -> EpisodeMetrics:
 
 
 def run(episodes: int, duration: float, seed: int, progress: bool = True) -> dict:
+    """The figures of ``episodes`` random command sequences of ``duration`` s (``pss-drake
+    bench locomotion``)."""
     scene = go1_scene()
     policy = OnnxVelocityPolicy(config=scene.policy_config)
     rng = np.random.default_rng(seed)
@@ -102,31 +102,3 @@ def run(episodes: int, duration: float, seed: int, progress: bool = True) -> dic
             sum(r.sim_time for r in results) / sum(r.wall_time for r in results)
         ),
     }
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--episodes", type=int, default=50, help="random sequences (default 50)")
-    parser.add_argument("--duration", type=float, default=20.0, help="seconds each (default 20)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--json", action="store_true", help="print one JSON object last")
-
-
-def main(args: argparse.Namespace) -> int:
-    result = run(args.episodes, args.duration, args.seed, progress=True)
-    print(f"episodes            {result['episodes']} x {result['duration_s']:.0f} s")
-    print(f"falls               {result['falls']}")
-    print(
-        f"tracking RMSE       {result['tracking_rmse']:.3f} m/s (0.2 s average;"
-        f" raw {result['tracking_rmse_raw']:.3f})"
-    )
-    if result["brakes"]:
-        print(
-            f"brake time          median {result['brake_time_median']:.2f} s,"
-            f" p95 {result['brake_time_p95']:.2f} s over {result['brakes']} brakes"
-        )
-    else:
-        print("brake time          no hard brake in these sequences (use a longer --duration)")
-    print(f"real-time factor    {result['realtime_factor']:.1f}x")
-    if args.json:
-        print(json.dumps(result))
-    return 0

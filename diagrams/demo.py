@@ -1,4 +1,4 @@
-"""``pss-drake demo``: the ceiling-fixture case with ``backup_cbf`` and ``pss``.
+"""The ceiling-fixture demo (``pss-drake demo``): one case with ``backup_cbf`` and ``pss``.
 
 For each method it runs the case over its whole horizon with Meshcat recording (the world,
 the occupancy the filter sees as disks and its backup rollout) and samples the robot's
@@ -8,7 +8,7 @@ planar speed and the filter's braking. It writes, in ``--out``:
 - ``CASE_speed.png``: planar speed of both runs against time, with the braking start of each
   and the fixture's first release, full detachment and the time its debris reaches the
   route marked (the paper's ceiling-speed figure);
-- ``CASE_summary.json`` and a two-row table on stdout.
+- ``CASE_summary.json`` (:func:`demo`), which the command prints as a two-row table.
 
 The release times and the debris time are read from the scenario's hidden timeline (the
 construction probe), for the figure only; no method sees them.
@@ -16,7 +16,6 @@ construction probe), for the figure only; no method sees them.
 
 from __future__ import annotations
 
-import argparse
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,10 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from pss_drake.scenarios import ceiling
-from pss_drake.scenarios.registry import case_by_id
 
-from .episode import run_episode
-from .methods import build_method_episode
+from .episode import build_episode, run_episode
 from .trace import TraceRecorder
 
 DEMO_CASE = "ceiling_00"
@@ -82,9 +79,9 @@ class Trace:
 
 def run_traced(case, method: str, out: Path, meshcat=None) -> tuple[dict, Trace, Path | None]:
     """Run ``method`` on ``case`` over the whole horizon, recording a replay and a trace."""
-    episode = build_method_episode(case, method, meshcat=meshcat)
+    episode = build_episode(case, method, meshcat=meshcat)
     sample = TraceRecorder(episode, period=SAMPLE_PERIOD)
-    visualizer = episode.systems.get("visualizer")
+    visualizer = episode.visualizer
     if visualizer is not None:
         visualizer.start_recording()
     row = run_episode(episode, stop_at_goal=False, on_step=sample)
@@ -95,49 +92,49 @@ def run_traced(case, method: str, out: Path, meshcat=None) -> tuple[dict, Trace,
     return row, Trace.from_frame(sample.frame()), html
 
 
+METHOD_COLOURS = {"backup_cbf": "tab:red", "pss": "tab:blue"}
+EVENT_STYLES = {
+    "first release": ("0.45", (0, (4, 2))),
+    "full detachment": ("0.2", (0, (6, 2, 1, 2))),
+    "debris on the route": ("black", "-."),
+}
+"""Colour and line style of each event mark of the speed figure."""
+
+
 def plot_speed(case, traces: dict[str, Trace], marks: dict[str, float | None], path: Path) -> Path:
+    """The planar speed of each run against time, with each run's braking start and the
+    scene's events as vertical lines named, with their times, in the legend below the plot
+    (labels on the plot itself ran into the traces)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(8.0, 3.6))
-    colours = {"backup_cbf": "tab:red", "pss": "tab:blue"}
+    fig, ax = plt.subplots(figsize=(9.0, 4.4))
     for method, trace in traces.items():
-        colour = colours.get(method)
-        ax.plot(trace.times, trace.speed, label=method, color=colour)
+        colour = METHOD_COLOURS.get(method)
+        ax.plot(trace.times, trace.speed, label=f"{method} speed", color=colour, linewidth=1.2)
         start = trace.braking_start(case.robot_speed)
         if start is not None:
-            ax.axvline(start, color=colour, linestyle=":", linewidth=1.4)
-            ax.annotate(
-                f"{method} brakes",
-                (start, 0.98),
-                xycoords=("data", "axes fraction"),
+            ax.axvline(
+                start,
                 color=colour,
-                fontsize=8,
-                rotation=90,
-                ha="right",
-                va="top",
+                linestyle=":",
+                linewidth=1.8,
+                label=f"{method} brakes ({start:.2f} s)",
             )
     for label, t in marks.items():
         if t is None:
             continue
-        ax.axvline(t, color="0.35", linestyle="--", linewidth=1.0)
-        ax.annotate(
-            label,
-            (t, 0.02),
-            xycoords=("data", "axes fraction"),
-            color="0.25",
-            fontsize=8,
-            rotation=90,
-            ha="left",
-            va="bottom",
-        )
+        colour, style = EVENT_STYLES.get(label, ("0.35", "--"))
+        ax.axvline(t, color=colour, linestyle=style, linewidth=1.2, label=f"{label} ({t:.2f} s)")
     ax.set_xlabel("time [s]")
     ax.set_ylabel("planar speed [m/s]")
-    ax.set_title(f"{case.case_id}: planar speed")
-    ax.legend(loc="upper right")
+    ax.set_title(f"{case.case_id}: planar speed of the robot, and when the fixture falls")
     ax.set_xlim(0.0, case.horizon)
+    ax.set_ylim(bottom=0.0)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=3, fontsize=9, frameon=False)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -168,63 +165,35 @@ def summary_rows(
     return out
 
 
-def _fmt(value) -> str:
-    if value is None:
-        return "-"
-    if isinstance(value, bool):
-        return "yes" if value else "no"
-    if isinstance(value, float):
-        return f"{value:.2f}"
-    return str(value)
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--case", default=DEMO_CASE, help="a ceiling case (default ceiling_00)")
-    parser.add_argument("--out", type=Path, default=Path("out/demo"))
-    parser.add_argument(
-        "--no-replay", action="store_true", help="skip the Meshcat replays (faster)"
-    )
-
-
-def main(args: argparse.Namespace) -> int:
-    case = case_by_id(args.case)
-    if case.scenario != "ceiling":
-        raise SystemExit(f"the demo shows a ceiling-fixture case, got {case.case_id}")
-    args.out.mkdir(parents=True, exist_ok=True)
+def demo(case, out: Path, replay: bool = True, say=print) -> dict:
+    """Run the demo on ``case`` (a ceiling case) into ``out`` and return its summary (what
+    ``CASE_summary.json`` holds); ``say`` gets a line per file written."""
+    out.mkdir(parents=True, exist_ok=True)
     rows, traces = {}, {}
     for method in DEMO_METHODS:
         meshcat = None
-        if not args.no_replay:
+        if replay:
             from pss_drake.systems.meshcat_visualizer import start_meshcat
 
             meshcat = start_meshcat()
-        rows[method], traces[method], html = run_traced(case, method, args.out, meshcat)
+        rows[method], traces[method], html = run_traced(case, method, out, meshcat)
         if html is not None:
-            print(f"wrote {html} (Meshcat replay, {method})")
+            say(f"wrote {html} (Meshcat replay, {method})")
     first, second = ceiling.release_times(case)
     route = case.params.get("probe_route_time")
     marks = {"first release": first, "full detachment": second, "debris on the route": route}
-    figure = plot_speed(case, traces, marks, args.out / f"{case.case_id}_speed.png")
-    print(f"wrote {figure} (planar speed)")
-    table = summary_rows(rows, traces, second, case.robot_speed)
+    figure = plot_speed(case, traces, marks, out / f"{case.case_id}_speed.png")
+    say(f"wrote {figure} (planar speed)")
     summary = {
         "case": case.case_id,
         "first_release": first,
         "full_detachment": second,
         "debris_on_route": route,
-        "rows": table,
+        "rows": summary_rows(rows, traces, second, case.robot_speed),
         "episodes": rows,
+        "speed_figure": str(figure),
     }
-    path = args.out / f"{case.case_id}_summary.json"
+    path = out / f"{case.case_id}_summary.json"
     path.write_text(json.dumps(summary, indent=1))
-    print(f"wrote {path}")
-    print(
-        f"{case.case_id}: first release {_fmt(first)} s, full detachment {_fmt(second)} s, "
-        f"debris on the route {_fmt(route)} s"
-    )
-    columns = ("method", "safe", "goal_reached", "time_to_goal", "braking_start")
-    columns += ("brakes_before_detachment", "min_clearance")
-    print(" | ".join(columns))
-    for r in table:
-        print(" | ".join(_fmt(r[c]) for c in columns))
-    return 0
+    say(f"wrote {path}")
+    return summary

@@ -1,20 +1,20 @@
-"""One benchmark episode as a Drake diagram, and its result row.
+"""One benchmark episode: its parts added to a DiagramBuilder, the built episode, its result row.
 
-``build_episode(case, method)`` wires, for the current-geometry baselines::
+:func:`add_episode` adds a method's episode (:class:`~pss_drake.diagrams.methods.MethodSpec`)
+to a user's builder and returns the parts before ``Build()``::
 
-    plant ──state──► CurrentGeometry ──occupancy──► filter ◄── NominalController ◄─ WaypointPlanner
-      ▲                                               │ u            ▲ v_cmd
-      │                                               ▼              │
-    LocomotionPolicy ◄── VelocityCommand ◄─v_cmd── AccelerationIntegrator
-    EpisodeMonitor (contacts of every physics step, clearance, goal)
+    Go1Station ──state──► occupancy source ──occupancy──► safety_filter ◄── u_nom ── Navigator
+       ▲   │                (CurrentGeometry,                   │ u                   ▲   │
+       │   │                 PssPerception)                     └─────────────────────┘   │
+       │   └──planar_state──────────────────────────────────────────────────────────────►│
+       └──────────────────────────── velocity_command ─────────────────────────────────────┘
+    object_geometry (measured) ─► EpisodeMonitor ◄── contacts, planar_state, base_pose, diagnostics
 
-The filter's planar state is the measured position with the *commanded* velocity (the
-double-integrator state the filter integrates). Other methods plug in by passing systems:
-``occupancy_source`` (any system with an ``occupancy`` output and no inputs from the episode),
-``perception`` (a function that adds a whole chain wired to the plant, e.g. the PSS camera,
-tracker, predictor and conformal occupancy of :mod:`pss_drake.diagrams.pss`) and
-``safety_filter`` (any system with ``planar_state``, ``u_nom`` and ``occupancy`` inputs and
-``u``/``diagnostics`` outputs).
+Every arrow is a connection in the user's builder, so a system is replaced by removing it and
+connecting another (``builder.RemoveSystem``, then ``Connect``;
+:meth:`EpisodeParts.replace_filter` and :meth:`EpisodeParts.replace_occupancy` do both), or a
+system inserted by disconnecting an arrow. :func:`build_episode` is the whole of it for a
+method, and :func:`run_episode` simulates a built episode and returns its result row.
 """
 
 from __future__ import annotations
@@ -27,42 +27,20 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 from pydrake.systems.analysis import Simulator
-from pydrake.systems.framework import Context, Diagram, DiagramBuilder, EventStatus, LeafSystem
-from pydrake.systems.primitives import ConstantVectorSource, Demultiplexer, Multiplexer
+from pydrake.systems.framework import Context, Diagram, DiagramBuilder, EventStatus, System
 
 from pss_drake.cbf import FilterConfig
 from pss_drake.current_geometry import ObjectGeoms, fixed_obstacles
 from pss_drake.monitor import GOAL_REACHED, MonitorGeoms
-from pss_drake.nominal import NominalConfig
+from pss_drake.obstacles import StaticObstacles
 from pss_drake.scenarios import registry
-from pss_drake.scenarios.base import N_POSES, POSE_DXY, POSE_YAW, WARMUP, CaseSpec
+from pss_drake.scenarios.base import N_POSES, POSE_DXY, POSE_YAW, CaseSpec, ScenarioScene
 from pss_drake.scenes import Go1Scene, go1_scene_from_spec
 from pss_drake.systems.episode import CurrentGeometry, EpisodeMonitor
-from pss_drake.systems.filters import BackupCbfFilter, PlainCbfFilter
-from pss_drake.systems.nominal import AccelerationIntegrator, NominalController
-from pss_drake.systems.waypoints import WaypointPlanner
 
-from .go1 import Go1Systems, add_go1
-
-BASELINES = ("plain_cbf", "backup_cbf")
-"""Methods this builder wires by itself (current geometry + a filter)."""
-BACKUP_HORIZON = {"ceiling": 8.0, "stack": 2.5, "dominoes": 2.5}
-"""Backup / current-geometry horizon per scenario, s (the authors' 8 s ceiling, 2.5 s
-routes)."""
-DEFAULT_BACKUP_HORIZON = 2.5
-"""Backup horizon of a user scenario, s (the authors' route scenes)."""
-
-
-def backup_horizon(case: CaseSpec) -> float:
-    """The backup and current-geometry horizon of ``case``'s scenario, s."""
-    return BACKUP_HORIZON.get(case.scenario, DEFAULT_BACKUP_HORIZON)
-
-
-def paper_filter_config(case: CaseSpec) -> FilterConfig:
-    """The paper's Backup CBF settings for ``case``: the defaults with the scenario's backup
-    horizon (:func:`backup_horizon`). An episode is filtered with them unless given others."""
-    return FilterConfig(backup_horizon=backup_horizon(case))
-
+from .methods import MethodSpec, backup_horizon, method
+from .navigator import Navigator
+from .station import Go1Station
 
 GOAL_HOLD = 0.5
 """An episode ends this long after the robot reached its goal, s."""
@@ -87,264 +65,275 @@ def start_pose(case: CaseSpec, index: int) -> StartPose:
     return StartPose(index, (case.start_x + float(dx), float(dy)), yaw)
 
 
-@dataclass(frozen=True)
-class PerceptionContext:
-    """What a ``perception`` function of :func:`build_episode` may wire to."""
-
-    builder: DiagramBuilder
-    plant: LeafSystem
-    planar_state: object
-    """The filter's planar state port: measured position, commanded velocity."""
-    case: CaseSpec
-    scene: object
-    """The case's :class:`~pss_drake.scenarios.base.ScenarioScene`."""
-    model: mujoco.MjModel
-    """The stepped model (the plant's)."""
-    filter_config: FilterConfig
-    heading_reference: object = None
-    """The locomotion command's ``heading_reference`` input: a perception may drive it (the
-    PSS chain's :class:`~pss_drake.systems.heading.LookAtLost`); left unconnected, the robot
-    faces along the route (+x)."""
-
-
-@dataclass
-class Episode:
-    """A built episode diagram and the handles a runner needs."""
-
-    case: CaseSpec
-    method: str
-    pose: StartPose
-    diagram: Diagram
-    go1: Go1Systems
-    monitor: EpisodeMonitor
-    safety_filter: LeafSystem | None
-    occupancy_source: LeafSystem | None
-    scene: Go1Scene
-    systems: dict[str, LeafSystem] = field(default_factory=dict)
-
-
-def episode_scene(case: CaseSpec):
+def episode_scene(case: CaseSpec) -> tuple[ScenarioScene, Go1Scene]:
     """The case's scene with the Go1 attached: (ScenarioScene, Go1Scene)."""
-    scenario = registry.scenario(case.scenario)
-    scene = scenario.build_scene(case)
+    scene = registry.scenario(case.scenario).build_scene(case)
     return scene, go1_scene_from_spec(scene.spec)
 
 
-def build_episode(
+@dataclass
+class EpisodeParts:
+    """The systems :func:`add_episode` added to a builder, and what they were made from.
+
+    A method without a filter (OmniVLA) has ``navigator``, ``safety_filter`` and
+    ``occupancy`` None and its body-command ``controller``.
+    """
+
+    case: CaseSpec
+    method: MethodSpec
+    pose: StartPose
+    scene: ScenarioScene
+    """The scenario's scene (objects, fixed obstacles, hidden process)."""
+    go1_scene: Go1Scene
+    station: Go1Station
+    object_geometry: CurrentGeometry
+    """The measured object geometry: the monitor's clearance, and the baselines' occupancy."""
+    monitor: EpisodeMonitor
+    filter_config: FilterConfig
+    static_obstacles: StaticObstacles
+    """The scene's fixed obstacles as the filters see them."""
+    occupancy: System | None = None
+    """The system whose ``occupancy`` output the filter and the navigator read."""
+    navigator: Navigator | None = None
+    safety_filter: System | None = None
+    controller: System | None = None
+    """A body-command controller (OmniVLA), when the method has no navigator."""
+    extras: dict[str, System] = field(default_factory=dict)
+    """Systems added beside these (the visualizer and its overlays, :func:`add_visualizer`)."""
+
+    @property
+    def perception(self) -> System | None:
+        """The PSS perception block, if the occupancy is one (it has a predictor)."""
+        return self.occupancy if hasattr(self.occupancy, "predictor") else None
+
+    def connect_filter(self, builder: DiagramBuilder, safety_filter: System) -> None:
+        """Wire ``safety_filter`` between the navigator and the occupancy: ``planar_state``,
+        ``u_nom`` and ``occupancy`` in, ``u`` out, and its ``diagnostics`` (if it has them)
+        to the monitor."""
+        nav = self.navigator
+        builder.Connect(
+            nav.GetOutputPort("planar_state"), safety_filter.GetInputPort("planar_state")
+        )
+        builder.Connect(nav.GetOutputPort("u_nom"), safety_filter.GetInputPort("u_nom"))
+        builder.Connect(
+            self.occupancy.GetOutputPort("occupancy"), safety_filter.GetInputPort("occupancy")
+        )
+        builder.Connect(safety_filter.GetOutputPort("u"), nav.GetInputPort("u"))
+        if safety_filter.HasOutputPort("diagnostics"):
+            builder.Connect(
+                safety_filter.GetOutputPort("diagnostics"), self.monitor.GetInputPort("diagnostics")
+            )
+
+    def replace_filter(self, builder: DiagramBuilder, safety_filter: System) -> System:
+        """Remove the episode's filter from ``builder`` and wire ``safety_filter`` in its place
+        (:meth:`connect_filter`); returns it. Call before :func:`add_visualizer`."""
+        builder.RemoveSystem(self.safety_filter)
+        if not builder.HasSubsystemNamed(safety_filter.get_name()):
+            builder.AddSystem(safety_filter)
+        self.safety_filter = safety_filter
+        self.connect_filter(builder, safety_filter)
+        return safety_filter
+
+    def replace_occupancy(self, builder: DiagramBuilder, source: System) -> System:
+        """Feed the filter and the navigator from ``source``'s ``occupancy`` output instead
+        (its ``state`` and ``planar_state`` inputs, where it has them, are wired to the
+        station and the navigator); the previous source is removed unless it is the measured
+        ``object_geometry``, which the monitor keeps reading. Returns ``source``."""
+        previous = self.occupancy
+        if previous is self.object_geometry:
+            for port in (
+                self.safety_filter.GetInputPort("occupancy"),
+                self.navigator.GetInputPort("occupancy"),
+            ):
+                builder.Disconnect(previous.GetOutputPort("occupancy"), port)
+        else:
+            builder.RemoveSystem(previous)
+        if not builder.HasSubsystemNamed(source.get_name()):
+            builder.AddSystem(source)
+        if source.HasInputPort("state"):
+            builder.Connect(self.station.GetOutputPort("state"), source.GetInputPort("state"))
+        if source.HasInputPort("planar_state"):
+            builder.Connect(
+                self.navigator.GetOutputPort("planar_state"), source.GetInputPort("planar_state")
+            )
+        occupancy = source.GetOutputPort("occupancy")
+        builder.Connect(occupancy, self.safety_filter.GetInputPort("occupancy"))
+        builder.Connect(occupancy, self.navigator.GetInputPort("occupancy"))
+        self.occupancy = source
+        return source
+
+
+def add_episode(
+    builder: DiagramBuilder,
     case: CaseSpec,
-    method: str,
+    method_spec: MethodSpec | str,
     *,
     pose_index: int = 0,
-    meshcat=None,
     policy=None,
-    occupancy_source: LeafSystem | None = None,
-    perception: Callable[[PerceptionContext], LeafSystem] | None = None,
-    safety_filter: LeafSystem | None = None,
-    filter_config: FilterConfig | None = None,
-) -> Episode:
-    """Wire one episode. ``method`` names the row; for the baselines the builder makes the
-    occupancy source and filter itself unless given.
-
-    ``occupancy_source``: a system with an ``occupancy`` output that needs no inputs from the
-    episode; ``perception``: a function that adds a whole chain (camera, tracker, predictor,
-    occupancy) to the builder, wired to the plant, and returns the system whose ``occupancy``
-    output the filter reads (see :mod:`pss_drake.diagrams.pss`)."""
+) -> EpisodeParts:
+    """Add the episode of ``method_spec`` (a spec, or a name of
+    :data:`~pss_drake.diagrams.methods.METHODS`) on ``case`` at pose variation ``pose_index``
+    to ``builder``, wired, and return its parts; ``policy`` replaces the fetched locomotion
+    policy. Nothing is built: connect, replace or insert systems, then ``builder.Build()``
+    (or :meth:`Episode.from_builder`)."""
+    spec = method(method_spec)
     scene, go1_scene = episode_scene(case)
-    model = go1_scene.model
     pose = start_pose(case, pose_index)
-    builder = DiagramBuilder()
-    go1 = add_episode_go1(builder, scene, go1_scene, pose, policy=policy)
-    plant = go1.plant
-    objects, measured = add_object_geometry(builder, case, scene, plant)
-    config = filter_config or paper_filter_config(case)
-    static = fixed_obstacles(model, scene.fixed_obstacles)
-
-    # Filter state: measured position, commanded velocity.
-    integrator = builder.AddNamedSystem("acceleration_integrator", AccelerationIntegrator())
-    split = builder.AddSystem(Demultiplexer([2, 2]))
-    join = builder.AddSystem(Multiplexer([2, 2]))
-    builder.Connect(plant.GetOutputPort("planar_state"), split.get_input_port())
-    builder.Connect(split.get_output_port(0), join.get_input_port(0))
-    builder.Connect(integrator.GetOutputPort("velocity_command"), join.get_input_port(1))
-    planar = join.get_output_port()
-
-    if perception is not None:
-        occupancy_source = perception(
-            PerceptionContext(
-                builder=builder,
-                plant=plant,
-                planar_state=planar,
-                case=case,
-                scene=scene,
-                model=plant.world.model,
-                filter_config=config,
-                heading_reference=go1.command.GetInputPort("heading_reference"),
-            )
-        )
-    elif occupancy_source is not None:
-        builder.AddSystem(occupancy_source)
-    else:
-        if method not in BASELINES:
-            raise ValueError(
-                f"method {method!r} needs an occupancy source or perception; this builder"
-                f" wires {BASELINES} by itself"
-            )
-        occupancy_source = measured
-    if safety_filter is None:
-        if method == "plain_cbf":
-            safety_filter = PlainCbfFilter(config=config, static_obstacles=static)
-        else:
-            safety_filter = BackupCbfFilter(config=config, static_obstacles=static)
-    builder.AddNamedSystem("safety_filter", safety_filter)
-
-    waypoints = builder.AddNamedSystem("waypoints", WaypointPlanner(goal=case.goal))
-    nominal = builder.AddNamedSystem(
-        "nominal", NominalController(config=NominalConfig(speed=case.robot_speed))
-    )
-    warmup = builder.AddNamedSystem("warmup_gate", WarmupGate(start=WARMUP))
-    builder.Connect(planar, waypoints.GetInputPort("planar_state"))
-    builder.Connect(
-        occupancy_source.GetOutputPort("occupancy"), waypoints.GetInputPort("occupancy")
-    )
-    builder.Connect(waypoints.GetOutputPort("goal"), nominal.GetInputPort("goal"))
-    builder.Connect(planar, nominal.GetInputPort("planar_state"))
-    builder.Connect(
-        integrator.GetOutputPort("velocity_command"), nominal.GetInputPort("velocity_command")
-    )
-    builder.Connect(nominal.GetOutputPort("u_nom"), warmup.GetInputPort("u_in"))
-    builder.Connect(planar, safety_filter.GetInputPort("planar_state"))
-    builder.Connect(warmup.GetOutputPort("u_out"), safety_filter.GetInputPort("u_nom"))
-    builder.Connect(
-        occupancy_source.GetOutputPort("occupancy"), safety_filter.GetInputPort("occupancy")
-    )
-    builder.Connect(safety_filter.GetOutputPort("u"), integrator.GetInputPort("u"))
-    builder.Connect(
-        integrator.GetOutputPort("velocity_command"), go1.command.GetInputPort("velocity_command")
-    )
-    if not builder.IsConnectedOrExported(go1.command.GetInputPort("heading_reference")):
-        heading = builder.AddNamedSystem("heading_reference", ConstantVectorSource(np.zeros(1)))
-        builder.Connect(heading.get_output_port(), go1.command.GetInputPort("heading_reference"))
-
-    monitor = add_monitor(builder, case, scene, go1_scene, plant, objects, measured)
-    builder.Connect(safety_filter.GetOutputPort("diagnostics"), monitor.GetInputPort("diagnostics"))
-    systems = {
-        "integrator": integrator,
-        "nominal": nominal,
-        "waypoints": waypoints,
-        "object_geometry": measured,
-    }
-    if meshcat is not None:
-        _add_meshcat(builder, meshcat, plant, occupancy_source, safety_filter, config, systems)
-    return Episode(
-        case,
-        method,
-        pose,
-        builder.Build(),
-        go1,
-        monitor,
-        safety_filter,
-        occupancy_source,
-        go1_scene,
-        systems,
-    )
-
-
-def add_episode_go1(builder, scene, go1_scene, pose: StartPose, **kwargs) -> Go1Systems:
-    """The Go1 of an episode (:func:`~pss_drake.diagrams.go1.add_go1`) at its start pose, with
-    the scene's hidden process and initial object velocities; ``kwargs`` go to ``add_go1``."""
-    return add_go1(
-        builder,
-        go1_scene,
-        start_xy=pose.xy,
-        start_yaw=pose.yaw,
-        process=scene.process,
-        initial_qvel=scene.initial_qvel,
-        **kwargs,
-    )
-
-
-def add_object_geometry(builder, case, scene, plant) -> tuple[ObjectGeoms, CurrentGeometry]:
-    """The objects' geoms and the measured-geometry system (the baselines' occupancy and the
-    monitor's clearance), wired to the plant's state."""
-    objects = ObjectGeoms.from_model(plant.world.model, scene.objects)
-    measured = builder.AddNamedSystem(
-        "object_geometry",
-        CurrentGeometry(model=plant.world.model, objects=objects, horizon=backup_horizon(case)),
-    )
-    builder.Connect(plant.GetOutputPort("state"), measured.GetInputPort("state"))
-    return objects, measured
-
-
-def add_monitor(builder, case, scene, go1_scene, plant, objects, measured) -> EpisodeMonitor:
-    """The episode monitor (contacts with hazards and fixed obstacles, clearance, goal),
-    wired to the plant and the measured object geometry; its ``diagnostics`` input (the
-    filter's) is left to the caller, unconnected when there is no filter."""
-    model = go1_scene.model
-    floor = np.array([g for g in range(model.ngeom) if model.geom(g).name == "floor"])
-    fixed = np.array([model.geom(n).id for n in scene.fixed_obstacles], dtype=int)
-    monitor = builder.AddNamedSystem(
-        "monitor",
-        EpisodeMonitor(
-            geoms=MonitorGeoms(
-                robot=go1_scene.layout.robot_geoms,
-                hazard=objects.hazard_geoms,
-                fixed=np.setdiff1d(fixed, floor),
-            ),
-            goal=case.goal,
+    station = builder.AddNamedSystem(
+        "go1",
+        Go1Station(
+            go1_scene,
+            start_xy=pose.xy,
+            start_yaw=pose.yaw,
+            process=scene.process,
+            initial_qvel=scene.initial_qvel,
+            policy=policy,
+            body_command=spec.controller.body_command,
         ),
     )
-    builder.Connect(plant.GetOutputPort("contacts"), monitor.GetInputPort("contacts"))
-    builder.Connect(plant.GetOutputPort("planar_state"), monitor.GetInputPort("planar_state"))
-    builder.Connect(plant.GetOutputPort("base_pose"), monitor.GetInputPort("base_pose"))
+    model = station.world.model
+    objects = ObjectGeoms.from_model(model, scene.objects)
+    measured = builder.AddNamedSystem(
+        "object_geometry",
+        CurrentGeometry(model=model, objects=objects, horizon=backup_horizon(case)),
+    )
+    builder.Connect(station.GetOutputPort("state"), measured.GetInputPort("state"))
+    monitor = builder.AddNamedSystem("monitor", _monitor(case, scene, go1_scene, objects))
+    for name in ("contacts", "planar_state", "base_pose"):
+        builder.Connect(station.GetOutputPort(name), monitor.GetInputPort(name))
     builder.Connect(
         measured.GetOutputPort("object_geometry"), monitor.GetInputPort("object_geometry")
     )
-    return monitor
+    parts = EpisodeParts(
+        case=case,
+        method=spec,
+        pose=pose,
+        scene=scene,
+        go1_scene=go1_scene,
+        station=station,
+        object_geometry=measured,
+        monitor=monitor,
+        filter_config=spec.filter_config(case),
+        static_obstacles=fixed_obstacles(model, scene.fixed_obstacles),
+    )
+    if spec.safety_filter is None:
+        parts.controller = spec.controller.add(builder, parts)
+        return parts
+    parts.navigator = builder.AddNamedSystem(
+        "navigator", Navigator(goal=case.goal, speed=case.robot_speed)
+    )
+    builder.Connect(
+        station.GetOutputPort("planar_state"), parts.navigator.GetInputPort("measured_planar_state")
+    )
+    builder.Connect(
+        parts.navigator.GetOutputPort("velocity_command"), station.GetInputPort("velocity_command")
+    )
+    parts.occupancy = spec.occupancy.add(builder, parts)
+    if parts.occupancy.HasInputPort("planar_state"):
+        builder.Connect(
+            parts.navigator.GetOutputPort("planar_state"),
+            parts.occupancy.GetInputPort("planar_state"),
+        )
+    builder.Connect(
+        parts.occupancy.GetOutputPort("occupancy"), parts.navigator.GetInputPort("occupancy")
+    )
+    parts.safety_filter = builder.AddNamedSystem("safety_filter", spec.safety_filter.make(parts))
+    parts.connect_filter(builder, parts.safety_filter)
+    return parts
 
 
-def _add_meshcat(builder, meshcat, plant, occupancy_source, safety_filter, config, systems):
-    """The world, the occupancy the filter sees and its backup rollout, in Meshcat."""
+def _monitor(case: CaseSpec, scene: ScenarioScene, go1_scene: Go1Scene, objects) -> EpisodeMonitor:
+    """The episode monitor: contacts with hazards and fixed obstacles, clearance, goal."""
+    model = go1_scene.model
+    floor = np.array([g for g in range(model.ngeom) if model.geom(g).name == "floor"])
+    fixed = np.array([model.geom(n).id for n in scene.fixed_obstacles], dtype=int)
+    return EpisodeMonitor(
+        geoms=MonitorGeoms(
+            robot=go1_scene.layout.robot_geoms,
+            hazard=objects.hazard_geoms,
+            fixed=np.setdiff1d(fixed, floor),
+        ),
+        goal=case.goal,
+    )
+
+
+def add_visualizer(builder: DiagramBuilder, parts: EpisodeParts, meshcat) -> None:
+    """Draw the episode in ``meshcat``: the world, and where there is a filter the occupancy
+    it reads (disks, inflated as the filter treats them) and its backup rollout. Add it last,
+    after any rewiring. The systems go to ``parts.extras``."""
     from pss_drake.systems.episode import FilterOverlays
     from pss_drake.systems.meshcat_visualizer import MujocoMeshcatVisualizer, OverlayPublisher
 
     visualizer = builder.AddNamedSystem(
-        "meshcat_visualizer", MujocoMeshcatVisualizer(model=plant.world.model, meshcat=meshcat)
+        "meshcat_visualizer",
+        MujocoMeshcatVisualizer(model=parts.station.world.model, meshcat=meshcat),
     )
-    builder.Connect(plant.GetOutputPort("state"), visualizer.GetInputPort("state"))
-    overlays = builder.AddNamedSystem("filter_overlays", FilterOverlays(clearance=config.clearance))
-    builder.Connect(occupancy_source.GetOutputPort("occupancy"), overlays.GetInputPort("occupancy"))
+    builder.Connect(parts.station.GetOutputPort("state"), visualizer.GetInputPort("state"))
+    parts.extras["visualizer"] = visualizer
+    if parts.safety_filter is None or not parts.safety_filter.HasOutputPort("diagnostics"):
+        return
+    overlays = builder.AddNamedSystem(
+        "filter_overlays", FilterOverlays(clearance=parts.filter_config.clearance)
+    )
+    builder.Connect(parts.occupancy.GetOutputPort("occupancy"), overlays.GetInputPort("occupancy"))
     builder.Connect(
-        safety_filter.GetOutputPort("diagnostics"), overlays.GetInputPort("diagnostics")
+        parts.safety_filter.GetOutputPort("diagnostics"), overlays.GetInputPort("diagnostics")
     )
     publisher = builder.AddNamedSystem("overlay_publisher", OverlayPublisher(meshcat=meshcat))
     builder.Connect(overlays.GetOutputPort("overlays"), publisher.GetInputPort("overlays"))
-    systems.update(visualizer=visualizer, overlays=overlays, overlay_publisher=publisher)
+    parts.extras.update(overlays=overlays, overlay_publisher=publisher)
 
 
-class WarmupGate(LeafSystem):
-    """Passes ``u_in`` through after ``start`` seconds; zero acceleration before (the robot
-    settles on its feet with a zero command).
+@dataclass
+class Episode:
+    """A built episode diagram and its parts."""
 
-    .. pydrake_system::
+    diagram: Diagram
+    parts: EpisodeParts
 
-        name: WarmupGate
-        input_ports:
-        - u_in
-        output_ports:
-        - u_out
-    """
+    @staticmethod
+    def from_builder(builder: DiagramBuilder, parts: EpisodeParts) -> Episode:
+        """Build ``builder`` (which :func:`add_episode` added ``parts`` to)."""
+        return Episode(builder.Build(), parts)
 
-    def __init__(self, *, start: float, size: int = 2) -> None:
-        super().__init__()
-        self._start = start
-        self._u = self.DeclareVectorInputPort("u_in", size)
-        self.DeclareVectorOutputPort(
-            "u_out",
-            size,
-            lambda c, o: o.SetFromVector(
-                self._u.Eval(c) if c.get_time() >= self._start else np.zeros(size)
-            ),
-        )
+    @property
+    def case(self) -> CaseSpec:
+        return self.parts.case
+
+    @property
+    def method(self) -> str:
+        """The method's name (the rows' ``method``)."""
+        return self.parts.method.name
+
+    @property
+    def pose(self) -> StartPose:
+        return self.parts.pose
+
+    @property
+    def monitor(self) -> EpisodeMonitor:
+        return self.parts.monitor
+
+    @property
+    def visualizer(self):
+        """The Meshcat visualizer (None unless built with one)."""
+        return self.parts.extras.get("visualizer")
+
+
+def build_episode(
+    case: CaseSpec,
+    method_spec: MethodSpec | str,
+    *,
+    pose_index: int = 0,
+    meshcat=None,
+    policy=None,
+) -> Episode:
+    """The built episode of ``method_spec`` on ``case`` (:func:`add_episode`, with the
+    visualizer when ``meshcat`` is given)."""
+    builder = DiagramBuilder()
+    parts = add_episode(builder, case, method_spec, pose_index=pose_index, policy=policy)
+    if meshcat is not None:
+        add_visualizer(builder, parts, meshcat)
+    return Episode.from_builder(builder, parts)
 
 
 def software_versions() -> dict[str, str]:
@@ -365,10 +354,12 @@ def software_versions() -> dict[str, str]:
 
 
 def release_renderers(diagram: Diagram) -> None:
-    """Free the OpenGL contexts of the diagram's cameras (a later render makes new ones).
-    Each holds tens of MB that the garbage collector does not see, so a worker running
-    hundreds of episodes would otherwise run out of memory."""
+    """Free the OpenGL contexts of the diagram's cameras, subdiagrams included (a later render
+    makes new ones). Each holds tens of MB that the garbage collector does not see, so a
+    worker running hundreds of episodes would otherwise run out of memory."""
     for system in diagram.GetSystems():
+        if isinstance(system, Diagram):
+            release_renderers(system)
         renderer = getattr(system, "renderer", None)
         if renderer is not None and hasattr(renderer, "close"):
             renderer.close()
@@ -382,11 +373,14 @@ def run_episode(
     on_step: Callable[[Context], None] | None = None,
     on_finish: Callable[[Context], None] | None = None,
 ) -> dict:
-    """Simulate an episode and return its result row. ``on_step`` is called with the root
-    context after every simulator step (to sample signals), ``on_finish`` at the end (to read
-    loggers or final states)."""
+    """Simulate an episode and return its result row. ``horizon`` None is the case's;
+    ``stop_at_goal`` ends the episode :data:`GOAL_HOLD` after the goal is reached;
+    ``on_step`` is called with the root context after every simulator step (to sample
+    signals), ``on_finish`` at the end (to read loggers or final states)."""
     case = episode.case
     horizon = case.horizon if horizon is None else horizon
+    if not (np.isfinite(horizon) and horizon > 0):
+        raise ValueError(f"the horizon must be a finite positive time, got {horizon}")
     simulator = Simulator(episode.diagram)
     root = simulator.get_mutable_context()
     monitor_context = episode.monitor.GetMyContextFromRoot(root)
@@ -429,4 +423,19 @@ def run_episode(
         "error": None,
         "versions": software_versions(),
     }
-    return row
+    label = episode.parts.method.calibration_label()
+    return row if label is None else {**row, "calibration": label}
+
+
+__all__ = [
+    "Episode",
+    "EpisodeParts",
+    "StartPose",
+    "add_episode",
+    "add_visualizer",
+    "build_episode",
+    "episode_scene",
+    "mujoco",
+    "run_episode",
+    "start_pose",
+]

@@ -1,19 +1,21 @@
-"""``pss-drake summarize DIR``: safe rates with cluster-bootstrap intervals, table and chart.
+"""Safe rates of a results folder with intervals, a table and a chart (``pss-drake
+summarize DIR``).
 
-The 95 % interval resamples the *base cases* (physical configurations) with replacement, each
-drawn case bringing all its pose variations, 10,000 times: poses of one case are not
-independent trials, so they are kept together.
+Poses of one base case (physical configuration) are not independent trials, so both intervals
+count base cases: the 95 % cluster bootstrap resamples the base cases with replacement, each
+drawn case bringing all its pose variations, 10,000 times; the exact interval is
+Clopper–Pearson over the base cases, each case's safe fraction counted as one trial (unlike the
+bootstrap it is not zero-width when every episode, or none, is safe).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
 import numpy as np
 
-from pss_drake.calibration_runs import WORKSPACE_HALF_WIDTH
+from pss_drake.calibration.index_set import WORKSPACE_HALF_WIDTH
 from pss_drake.monitor import ROBOT_RADIUS
 from pss_drake.scenarios.registry import SCENARIOS
 
@@ -40,6 +42,20 @@ def cluster_bootstrap(
     means = sums[draws].sum(axis=1) / counts[draws].sum(axis=1)
     alpha = (1.0 - CONFIDENCE) / 2.0
     return float(np.quantile(means, alpha)), float(np.quantile(means, 1.0 - alpha))
+
+
+def case_interval(values: np.ndarray, clusters: np.ndarray) -> tuple[float, float]:
+    """Exact (Clopper–Pearson) interval of the mean of ``values`` over its ``clusters``: each
+    cluster's mean counted as one trial (a fraction of a success where its episodes differ)."""
+    from scipy import stats
+
+    ids, inverse = np.unique(clusters, return_inverse=True)
+    means = np.bincount(inverse, weights=values) / np.bincount(inverse)
+    n, k = ids.size, float(means.sum())
+    alpha = 1.0 - CONFIDENCE
+    low = 0.0 if k <= 0 else float(stats.beta.ppf(alpha / 2, k, n - k + 1))
+    high = 1.0 if k >= n else float(stats.beta.ppf(1 - alpha / 2, k + 1, n - k))
+    return low, high
 
 
 def summarize_rows(rows: list[dict]) -> dict:
@@ -70,12 +86,16 @@ def _group(rows: list[dict]) -> dict:
             "safe_rate": None,
             "ci_low": None,
             "ci_high": None,
+            "exact_low": None,
+            "exact_high": None,
+            "cases": 0,
             "goal_rate": None,
             "median_time_to_goal": None,
         }
     safe = np.array([bool(r["safe"]) for r in ok], dtype=float)
     clusters = np.array([r["base_case"] for r in ok])
     low, high = cluster_bootstrap(safe, clusters)
+    exact_low, exact_high = case_interval(safe, clusters)
     times = [r["time_to_goal"] for r in ok if r.get("time_to_goal") is not None]
     return {
         "n": len(ok),
@@ -83,6 +103,9 @@ def _group(rows: list[dict]) -> dict:
         "safe_rate": float(safe.mean()),
         "ci_low": low,
         "ci_high": high,
+        "exact_low": exact_low,
+        "exact_high": exact_high,
+        "cases": int(np.unique(clusters).size),
         "goal_rate": float(np.mean([bool(r["goal_reached"]) for r in ok])),
         "median_time_to_goal": float(np.median(times)) if times else None,
         "realtime_factor_median": float(np.median([r["realtime_factor"] for r in ok])),
@@ -92,8 +115,8 @@ def _group(rows: list[dict]) -> dict:
 
 def _left_workspace(rows: list[dict]) -> float | None:
     """The share of ``rows`` whose robot left the workspace the calibration covers (its body
-    strayed more than :data:`~pss_drake.calibration_runs.WORKSPACE_HALF_WIDTH` from the route
-    line), over the rows that record the route offset (None if none do)."""
+    strayed more than :data:`~pss_drake.calibration.index_set.WORKSPACE_HALF_WIDTH` from the
+    route line), over the rows that record the route offset (None if none do)."""
     offsets = [r["max_route_offset"] for r in rows if r.get("max_route_offset") is not None]
     if not offsets:
         return None
@@ -106,24 +129,30 @@ def _pct(x: float | None) -> str:
 
 def markdown_table(summary: dict) -> str:
     lines = [
-        "| method | scope | n | safe | 95 % CI | goal | median time to goal | left workspace |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| method | scope | n | safe | 95 % bootstrap | 95 % exact (cases) | goal"
+        " | median time to goal | left workspace |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for method, groups in summary.items():
         for scope, g in groups.items():
             if g.get("unavailable") and scope == "all":
                 lines.append(
-                    f"| {method} | all | n/a (unavailable) | n/a | n/a | n/a | n/a | n/a |"
+                    f"| {method} | all | n/a (unavailable) | n/a | n/a | n/a | n/a | n/a | n/a |"
                 )
                 continue
             if g["n"] == 0 and not g["errors"]:
                 continue
             ci = "n/a" if g["ci_low"] is None else f"{_pct(g['ci_low'])} – {_pct(g['ci_high'])}"
+            exact = (
+                "n/a"
+                if g["exact_low"] is None
+                else f"{_pct(g['exact_low'])} – {_pct(g['exact_high'])}"
+            )
             ttg = g["median_time_to_goal"]
             n = f"{g['n']}" + (f" (+{g['errors']} errors)" if g["errors"] else "")
             ttg_text = "n/a" if ttg is None else f"{ttg:.1f} s"
             lines.append(
-                f"| {method} | {scope} | {n} | {_pct(g['safe_rate'])} | {ci}"
+                f"| {method} | {scope} | {n} | {_pct(g['safe_rate'])} | {ci} | {exact}"
                 f" | {_pct(g['goal_rate'])} | {ttg_text} | {_pct(g.get('left_workspace_rate'))} |"
             )
     return "\n".join(lines)
@@ -145,8 +174,8 @@ def bar_chart(summary: dict, path: Path) -> Path:
             g = summary[method][scope]
             r = g["safe_rate"] if g["safe_rate"] is not None else np.nan
             rates.append(100 * r)
-            lows.append(100 * (r - g["ci_low"]) if g["ci_low"] is not None else 0)
-            highs.append(100 * (g["ci_high"] - r) if g["ci_high"] is not None else 0)
+            lows.append(100 * (r - g["exact_low"]) if g["exact_low"] is not None else 0)
+            highs.append(100 * (g["exact_high"] - r) if g["exact_high"] is not None else 0)
         x = np.arange(len(scopes)) + k * width
         label = (
             f"{method} (n/a: unavailable)" if summary[method]["all"].get("unavailable") else method
@@ -156,7 +185,7 @@ def bar_chart(summary: dict, path: Path) -> Path:
     ax.set_ylabel("safe episodes [%]")
     ax.set_ylim(0, 105)
     ax.legend()
-    ax.set_title("Safe episode rate, 95 % cluster-bootstrap interval")
+    ax.set_title("Safe episode rate, 95 % exact interval over base cases")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -204,7 +233,7 @@ def write_results_csv(rows: list[dict], path: Path) -> Path:
 
 def calibration_lines(rows: list[dict]) -> list[str]:
     """One line per method whose rows record a calibration (``calibration``, see
-    :func:`~pss_drake.diagrams.methods.calibration_label`): which one its figures are of."""
+    :func:`~pss_drake.calibration.files.calibration_label`): which one its figures are of."""
     labels: dict[str, set[str]] = {}
     for r in rows:
         if r.get("calibration"):
@@ -212,44 +241,27 @@ def calibration_lines(rows: list[dict]) -> list[str]:
     return [f"{m}: calibration {', '.join(sorted(v))}" for m, v in sorted(labels.items())]
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("directory", type=Path, help="a benchmark output folder")
-    parser.add_argument("--json", action="store_true", help="print one JSON object last")
-
-
-def main(args: argparse.Namespace) -> int:
-    rows = list(latest_rows(args.directory).values())
+def summarize_folder(directory: Path) -> dict:
+    """Summarise a results folder: write ``summary.md``, ``summary.json``, ``safe_rate.png``
+    and ``results.csv`` into it and return ``{"summary", "table", "files"}``; ``ValueError``
+    for a folder without rows."""
+    directory = Path(directory)
+    rows = list(latest_rows(directory).values())
     if not rows:
-        print(f"no rows in {args.directory}")
-        return 1
+        raise ValueError(f"no result rows in {directory}")
     summary = summarize_rows(rows)
     table = markdown_table(summary)
     notes = calibration_lines(rows)
     if notes:
         table += "\n\n" + "\n".join(f"- {line}" for line in notes)
-    (args.directory / "summary.md").write_text(table + "\n")
-    png = bar_chart(summary, args.directory / "safe_rate.png")
-    (args.directory / "summary.json").write_text(json.dumps(summary, indent=2))
-    csv = write_results_csv(rows, args.directory / "results.csv")
-    print(table)
-    print(f"wrote {args.directory / 'summary.md'}, {png}, {args.directory / 'summary.json'}, {csv}")
-    if args.json:
-        print(
-            json.dumps(
-                {
-                    m: {
-                        k: g["all"].get(k)
-                        for k in (
-                            "safe_rate",
-                            "ci_low",
-                            "ci_high",
-                            "goal_rate",
-                            "n",
-                            "left_workspace_rate",
-                        )
-                    }
-                    for m, g in summary.items()
-                }
-            )
-        )
-    return 0
+    files = {
+        "table": directory / "summary.md",
+        "chart": directory / "safe_rate.png",
+        "summary": directory / "summary.json",
+        "results": directory / "results.csv",
+    }
+    files["table"].write_text(table + "\n")
+    bar_chart(summary, files["chart"])
+    files["summary"].write_text(json.dumps(summary, indent=2))
+    write_results_csv(rows, files["results"])
+    return {"summary": summary, "table": table, "files": {k: str(v) for k, v in files.items()}}

@@ -1,5 +1,5 @@
-"""Per-episode diagnostics: time series sampled while an episode runs, saved as parquet, and
-``pss-drake plot TRACE``.
+"""Per-episode diagnostics: time series sampled while an episode runs, saved as parquet and
+plotted (``pss-drake episode --trace``, ``pss-drake plot``).
 
 :class:`TraceRecorder` is an ``on_step`` callback of
 :func:`~pss_drake.diagrams.episode.run_episode`: every ``period`` s of simulated time it
@@ -16,16 +16,14 @@ predictor), and per object of the occupancy, ``<id>_radius`` (its disk's radius 
 ``<id>_clearance`` (the distance from the robot's centre to that disk, m: negative inside
 it; the filter also keeps the robot's radius and margin off it) and, where the occupancy is
 a predicted one (the PSS methods), ``<id>_class`` (the event class of its answer, under which
-a calibration looks its conformal radius up). ``pss-drake standstill`` adds up, over traces,
-the time the robot stood still by the disk that held it (:mod:`~pss_drake.diagrams.standstill`).
-``nearest`` names the object of least clearance; ``occupancy_whole`` is True while the
+a calibration looks its conformal radius up). ``nearest`` names the object of least
+clearance; ``occupancy_whole`` is True while the
 occupancy is the whole plane (no prediction in force: the robot brakes). They answer the
 usual question about a stopped robot: whose disk, of what class, holds it.
 """
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import numpy as np
@@ -42,10 +40,12 @@ class TraceRecorder:
         self.period = period
         self.rows: list[dict] = []
         self._contexts: dict = {}
-        try:
-            self._predictor = episode.diagram.GetSubsystemByName("event_predictor")
-        except RuntimeError:
-            self._predictor = None
+        parts = episode.parts
+        perception = parts.perception
+        self._predictor = None if perception is None else perception.predictor
+        self._station = parts.station
+        self._filter = parts.safety_filter
+        self._occupancy = parts.occupancy
 
     def _context(self, system, root):
         key = id(system)
@@ -57,8 +57,8 @@ class TraceRecorder:
         t = root.get_time()
         if self.rows and t < self.rows[-1]["t"] + self.period - 1e-9:
             return
-        plant = self.episode.go1.plant
-        x = np.asarray(plant.GetOutputPort("planar_state").Eval(self._context(plant, root)))
+        station = self._station
+        x = np.asarray(station.GetOutputPort("planar_state").Eval(self._context(station, root)))
         row = {
             "t": float(t),
             "x": float(x[0]),
@@ -67,9 +67,9 @@ class TraceRecorder:
             "vy": float(x[3]),
             "speed": float(np.hypot(x[2], x[3])),
         }
-        row.update(_filter_columns(self.episode.safety_filter, root, self._context))
+        row.update(_filter_columns(self._filter, root, self._context))
         row.update(_predictor_columns(self._predictor, root, self._context))
-        row.update(_occupancy_columns(self.episode.occupancy_source, x[:2], root, self._context))
+        row.update(_occupancy_columns(self._occupancy, x[:2], root, self._context))
         self.rows.append(row)
 
     def frame(self):
@@ -98,7 +98,7 @@ def _filter_columns(safety_filter, root, context_of) -> dict:
         "n_active": -1,
         "active_kinds": "",
     }
-    if safety_filter is None:
+    if safety_filter is None or not safety_filter.HasOutputPort("diagnostics"):
         return empty
     result = safety_filter.GetOutputPort("diagnostics").Eval(context_of(safety_filter, root))
     if not hasattr(result, "u_nom"):
@@ -202,17 +202,3 @@ def plot_trace(trace, path: str | Path, title: str = "") -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("trace", type=Path, help="a trace written by `pss-drake episode --trace`")
-    parser.add_argument("--out", type=Path, default=None, help="figure (default: TRACE.png)")
-
-
-def main(args: argparse.Namespace) -> int:
-    import pandas as pd
-
-    trace = pd.read_parquet(args.trace)
-    out = args.out or args.trace.with_suffix(".png")
-    print(f"wrote {plot_trace(trace, out, title=args.trace.stem)}")
-    return 0

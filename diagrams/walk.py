@@ -1,8 +1,7 @@
-"""The Go1 walking a command profile in a Drake Simulator: ``pss-drake walk``."""
+"""The Go1 walking a command profile in a Drake Simulator (``pss-drake walk``)."""
 
 from __future__ import annotations
 
-import argparse
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,9 +12,10 @@ from pydrake.systems.framework import Diagram, DiagramBuilder
 from pydrake.systems.primitives import Demultiplexer, TrajectorySource, VectorLogSink
 from pydrake.trajectories import PiecewisePolynomial
 
-from pss_drake.command_profiles import CommandProfile, walk_profile
-from pss_drake.diagrams.go1 import Go1Systems, add_go1
+from pss_drake.command_profiles import CommandProfile
 from pss_drake.scenes import Go1Scene, go1_scene
+
+from .station import Go1Station
 
 LOG_PERIOD = 0.02
 """Sampling period of the logged signals, s (the control rate)."""
@@ -26,7 +26,7 @@ class WalkDiagram:
     """A built walking diagram and the handles a caller needs."""
 
     diagram: Diagram
-    go1: Go1Systems
+    station: Go1Station
     measured_log: VectorLogSink
     """Logs the plant's ``planar_state`` [x, y, vx, vy]."""
     pose_log: VectorLogSink
@@ -49,17 +49,18 @@ def build_walk_diagram(
     meshcat=None,
     policy=None,
 ) -> WalkDiagram:
-    """The Go1 on flat ground driven by ``profile`` through :class:`VelocityCommand`."""
+    """The Go1 on flat ground (a :class:`~pss_drake.diagrams.station.Go1Station`) driven by
+    ``profile``."""
     scene = scene or go1_scene()
     builder = DiagramBuilder()
-    go1 = add_go1(builder, scene, policy=policy)
+    station = builder.AddNamedSystem("go1", Go1Station(scene, policy=policy))
     source = builder.AddNamedSystem("command_profile", profile_source(profile))
     split = builder.AddSystem(Demultiplexer([2, 1]))
     builder.Connect(source.get_output_port(), split.get_input_port())
-    builder.Connect(split.get_output_port(0), go1.command.GetInputPort("velocity_command"))
-    builder.Connect(split.get_output_port(1), go1.command.GetInputPort("heading_reference"))
-    measured = _log(builder, go1.plant.GetOutputPort("planar_state"), "planar_state_log")
-    pose = _log(builder, go1.plant.GetOutputPort("base_pose"), "base_pose_log")
+    builder.Connect(split.get_output_port(0), station.GetInputPort("velocity_command"))
+    builder.Connect(split.get_output_port(1), station.GetInputPort("heading_reference"))
+    measured = _log(builder, station.GetOutputPort("planar_state"), "planar_state_log")
+    pose = _log(builder, station.GetOutputPort("base_pose"), "base_pose_log")
     command = _log(builder, source.get_output_port(), "command_log")
     visualizer = None
     if meshcat is not None:
@@ -68,8 +69,8 @@ def build_walk_diagram(
         visualizer = builder.AddNamedSystem(
             "meshcat_visualizer", MujocoMeshcatVisualizer(model=scene.model, meshcat=meshcat)
         )
-        builder.Connect(go1.plant.GetOutputPort("state"), visualizer.GetInputPort("state"))
-    return WalkDiagram(builder.Build(), go1, measured, pose, command, visualizer)
+        builder.Connect(station.GetOutputPort("state"), visualizer.GetInputPort("state"))
+    return WalkDiagram(builder.Build(), station, measured, pose, command, visualizer)
 
 
 def _log(builder: DiagramBuilder, port, name: str) -> VectorLogSink:
@@ -143,49 +144,3 @@ def plot_walk(log: WalkLog, path: Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--out",
-        type=Path,
-        default=Path("out/walk"),
-        help="folder for walk.html and walk_velocity.png (default: out/walk)",
-    )
-    parser.add_argument(
-        "--duration",
-        type=float,
-        default=None,
-        help="seconds to simulate (default: the whole profile)",
-    )
-    parser.add_argument(
-        "--no-meshcat", action="store_true", help="skip the Meshcat replay (faster)"
-    )
-    parser.add_argument("--port", type=int, default=None, help="Meshcat port (localhost)")
-
-
-def main(args: argparse.Namespace) -> int:
-    profile = walk_profile()
-    duration = args.duration if args.duration is not None else profile.duration
-    meshcat = None
-    if not args.no_meshcat:
-        from pss_drake.systems.meshcat_visualizer import start_meshcat
-
-        meshcat = start_meshcat(args.port)
-        print(f"Meshcat: {meshcat.web_url()}")
-    walk = build_walk_diagram(profile, meshcat=meshcat)
-    if walk.visualizer is not None:
-        walk.visualizer.start_recording()
-    log = simulate_walk(walk, duration)
-    args.out.mkdir(parents=True, exist_ok=True)
-    png = plot_walk(log, args.out / "walk_velocity.png")
-    print(
-        f"simulated {duration:.1f} s in {log.wall_time:.1f} s wall"
-        f" ({duration / log.wall_time:.1f}x real time)"
-    )
-    if walk.visualizer is not None:
-        walk.visualizer.stop_recording()
-        html = walk.visualizer.write_html(args.out / "walk.html")
-        print(f"wrote {html} (Meshcat replay)")
-    print(f"wrote {png} (commanded vs measured planar velocity)")
-    return 0

@@ -64,7 +64,7 @@ def update_monitor(
     robot (lowest point <= ADMIT_HEIGHT); negative means overlapping footprints. The route
     offset is how far the robot's centre strays from the route line (the x axis), the
     largest over the episode: a detour's width, against the workspace the calibration covers
-    (:func:`~pss_drake.calibration_runs.workspace`).
+    (:func:`~pss_drake.calibration.index_set.workspace`).
     """
     s = np.array(state, dtype=float)
     if contacts.involving(geoms.robot, geoms.hazard).size:

@@ -28,9 +28,9 @@ class Occupancy:
     - ``valid``: ``False`` means the whole plane is occupied (invalid or missing prediction).
     - ``object_ids``: n_obj names, for diagnostics.
     - ``classes``: per object, the event class of its answer
-      (:func:`~pss_drake.conformal.answer_class`: ``"still"``, ``"lost"``, ...), under which
-      a calibration looks its conformal radius up; a predicted occupancy has them with or
-      without a calibration, others (current geometry, the whole plane) none.
+      (:func:`~pss_drake.calibration.classes.answer_class`: ``"still"``, ``"lost"``, ...),
+      under which a calibration looks its conformal radius up; a predicted occupancy has them
+      with or without a calibration, others (current geometry, the whole plane) none.
 
     Construction validates shapes and values and raises ``ValueError`` saying what to fix.
     """

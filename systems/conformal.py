@@ -1,5 +1,5 @@
 """The predicted (conformal) occupancy as a Drake system: a thin wrapper of
-:func:`pss_drake.conformal.predicted_occupancy`."""
+:func:`pss_drake.calibration.occupancy.predicted_occupancy`."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from collections.abc import Sequence
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import Context, LeafSystem
 
-from pss_drake.conformal import Calibration, Region, predicted_occupancy
+from pss_drake.calibration import Calibration, Region, predicted_occupancy
 from pss_drake.events import EventPrediction, Tracks
 from pss_drake.motion import MotionConfig
 from pss_drake.occupancy import Occupancy, whole_plane
@@ -49,7 +49,7 @@ class ConformalOccupancy(LeafSystem):
 
     ``calibration`` None gives no conformal margin (the ``pss_no_conformal`` method).
     ``region`` is the workspace the calibration covers,
-    :func:`~pss_drake.calibration_runs.workspace` of the case (answers that keep an object
+    :func:`~pss_drake.calibration.index_set.workspace` of the case (answers that keep an object
     out of it are of class ``away``); None files no answer away.
     """
 

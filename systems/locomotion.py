@@ -94,7 +94,8 @@ class VelocityCommand(LeafSystem):
         - body_velocity_command
 
     - ``velocity_command``: planar ``(vx, vy)`` in the world frame, m/s.
-    - ``heading_reference``: desired yaw, rad.
+    - ``heading_reference``: desired yaw, rad (optional: unconnected, the robot faces +x,
+      along the benchmark's routes).
     - ``base_pose``: ``[x, y, z, qw, qx, qy, qz]``; ``base_twist``: ``[v_W (3), w_B (3)]``.
     - ``body_velocity_command``: ``(vx, vy, wz)`` for :class:`LocomotionPolicy`.
     """
@@ -118,19 +119,24 @@ class VelocityCommand(LeafSystem):
         output.SetFromVector(
             body_velocity_command(
                 velocity_command_W=self._v.Eval(context),
-                heading_reference=float(self._heading.Eval(context)[0]),
+                heading_reference=self._heading_reference(context),
                 base_quat=self._pose.Eval(context)[3:7],
                 tracking_state=context.get_discrete_state(self._tracking).get_value(),
                 config=self._config,
             )
         )
 
+    def _heading_reference(self, context: Context) -> float:
+        if not self._heading.HasValue(context):
+            return 0.0
+        return float(self._heading.Eval(context)[0])
+
     def _update(self, context: Context, discrete_state: DiscreteValues) -> None:
         discrete_state.set_value(
             self._tracking,
             update_tracking(
                 velocity_command_W=self._v.Eval(context),
-                heading_reference=float(self._heading.Eval(context)[0]),
+                heading_reference=self._heading_reference(context),
                 base_quat=self._pose.Eval(context)[3:7],
                 base_twist=self._twist.Eval(context),
                 tracking_state=context.get_discrete_state(self._tracking).get_value(),

@@ -62,7 +62,7 @@ DISK_THICKNESS_M = 0.004
 """Thickness of the flat cylinders that draw occupancy disks."""
 
 MESHCAT_HOST = "localhost"
-"""The Meshcat server binds to the loopback interface only (DESIGN.md: bind to localhost)."""
+"""The Meshcat server binds to the loopback interface only (never every interface)."""
 
 _UNIT_SEGMENT = np.asfortranarray(np.array([[0.0, 1.0], [0.0, 0.0], [0.0, 0.0]]))
 """(3, 2): a unit line from the origin along x; each polyline segment is a scaled copy."""

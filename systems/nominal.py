@@ -1,4 +1,4 @@
-"""The nominal controller and the acceleration integrator as Drake systems."""
+"""The nominal controller, the acceleration integrator and the small systems around them."""
 
 from __future__ import annotations
 
@@ -127,3 +127,62 @@ class AccelerationIntegrator(LeafSystem):
         v = context.get_discrete_state(self._state).get_value()
         u = _require(self, self._u, context)
         discrete_state.set_value(self._state, integrate_acceleration(v, u, self._config))
+
+
+class WarmupGate(LeafSystem):
+    """Passes ``u_in`` through after ``start`` seconds; zero before (the robot settles on its
+    feet with a zero command).
+
+    .. pydrake_system::
+
+        name: WarmupGate
+        input_ports:
+        - u_in
+        output_ports:
+        - u_out
+    """
+
+    def __init__(self, *, start: float, size: int = PLANAR_SIZE) -> None:
+        super().__init__()
+        self.set_name("WarmupGate")
+        self._start = start
+        self._u = self.DeclareVectorInputPort("u_in", size)
+        self.DeclareVectorOutputPort(
+            "u_out",
+            size,
+            lambda c, o: o.SetFromVector(
+                self._u.Eval(c) if c.get_time() >= self._start else np.zeros(size)
+            ),
+        )
+
+
+class CommandedPlanarState(LeafSystem):
+    """The planar double-integrator state a safety filter works on: the measured position with
+    the *commanded* velocity (the velocity the filter's acceleration integrates into).
+
+    .. pydrake_system::
+
+        name: CommandedPlanarState
+        input_ports:
+        - measured_planar_state
+        - velocity_command
+        output_ports:
+        - planar_state
+
+    - ``measured_planar_state`` (4,): the robot's measured ``[px, py, vx, vy]`` [m, m/s].
+    - ``velocity_command`` (2,): ``v_cmd`` [m/s] (:class:`AccelerationIntegrator`'s output).
+    - ``planar_state`` (4,): ``[px, py, v_cmd_x, v_cmd_y]``, a direct function of the inputs.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.set_name("CommandedPlanarState")
+        self._measured = self.DeclareVectorInputPort("measured_planar_state", PLANAR_STATE_SIZE)
+        self._velocity = self.DeclareVectorInputPort("velocity_command", PLANAR_SIZE)
+        self.DeclareVectorOutputPort("planar_state", PLANAR_STATE_SIZE, self._calc)
+
+    def _calc(self, context: Context, output: BasicVector) -> None:
+        measured = _require(self, self._measured, context)
+        output.SetFromVector(
+            np.concatenate([measured[:2], _require(self, self._velocity, context)])
+        )

@@ -10,9 +10,9 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import Context, EventStatus, LeafSystem, State
 
+from pss_drake.calibration import Calibration, Region, predicted_occupancy
 from pss_drake.camera import RgbdFrame
 from pss_drake.cbf import FilterConfig, backup_margins, occupancy_grid
-from pss_drake.conformal import Calibration, Region, predicted_occupancy
 from pss_drake.dynamics import DoubleIntegratorBrakeFlow
 from pss_drake.events import EventPrediction, Tracks
 from pss_drake.motion import MotionConfig

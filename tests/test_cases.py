@@ -39,12 +39,14 @@ def test_episode_command_prints_a_row_and_writes_a_replay(tmp_path, capsys):
                 "1.5",
                 "--meshcat-html",
                 str(html),
+                "--json",
             ]
         )
         == 0
     )
-    out = capsys.readouterr().out
-    row = json.loads(out[out.index("{") :])
+    captured = capsys.readouterr()
+    row = json.loads(captured.out)  # only the row on stdout
+    assert "Meshcat replay" in captured.err
     assert row["case_id"] == "dominoes_00_p0" and row["method"] == "plain_cbf"
     assert row["sim_time"] == 1.5 and row["error"] is None
     assert "set_animation" in html.read_text()

@@ -1,6 +1,7 @@
 """Episode machinery: waypoints, current geometry, monitor, the episode diagram, batches."""
 
 import json
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -10,6 +11,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 
 from pss_drake.current_geometry import ObjectGeoms, fixed_obstacles
+from pss_drake.diagrams.methods import FilterSpec, MethodSpec
 from pss_drake.filters import FilterResult
 from pss_drake.monitor import (
     FIRST_INTERVENTION,
@@ -174,6 +176,32 @@ class NothingSeen(LeafSystem):
         )
 
 
+@dataclass(frozen=True)
+class SeesNothing:
+    """A user's occupancy source: :class:`NothingSeen`."""
+
+    calibration = None
+
+    def add(self, builder, parts):
+        return builder.AddSystem(NothingSeen())
+
+
+@dataclass(frozen=True)
+class NoFilter(FilterSpec):
+    """A user's 'filter': :class:`PassThrough`."""
+
+    def make(self, parts):
+        return PassThrough()
+
+
+@dataclass(frozen=True)
+class BrokenFilter(FilterSpec):
+    """A filter whose construction fails (the episode must become an error row)."""
+
+    def make(self, parts):
+        raise RuntimeError("this filter cannot be built")
+
+
 @pytest.fixture(scope="module")
 def episode_api(policy):
     from pss_drake.diagrams.episode import build_episode, run_episode
@@ -193,13 +221,9 @@ def test_backup_cbf_detours_around_debris_and_reaches_the_goal(episode_api):
 
 def test_monitor_catches_an_unfiltered_robot_walking_into_the_box(episode_api):
     build, run = episode_api
-    episode = build(
-        toy_scenario.case(box_z=0.1, horizon=8.0),
-        "unfiltered",
-        safety_filter=PassThrough(),
-        occupancy_source=NothingSeen(),
-    )
-    row = run(episode)
+    unfiltered = MethodSpec("unfiltered", SeesNothing(), NoFilter())
+    row = run(build(toy_scenario.case(box_z=0.1, horizon=8.0), unfiltered))
+    assert row["method"] == "unfiltered"
     assert row["hazard_contact"] and not row["safe"]
     assert row["first_hazard_contact_time"] < 8.0
 
@@ -221,9 +245,11 @@ def test_pose_variations_are_seeded_and_bounded():
 # -- batches and summaries -------------------------------------------------------------
 def test_batch_rows_errors_and_resume(tmp_path):
     from pss_drake.diagrams.batch import Configuration, append_row, read_rows, run_batch
+    from pss_drake.diagrams.methods import METHODS, CurrentGeometryOccupancy
 
-    good = Configuration(toy_scenario.case(box_y=1.2, horizon=6.0), 0, "plain_cbf")
-    bad = Configuration(toy_scenario.case(case_id="toy_01"), 0, "no_such_method")
+    good = Configuration(toy_scenario.case(box_y=1.2, horizon=6.0), 0, METHODS["plain_cbf"])
+    broken = MethodSpec("broken", CurrentGeometryOccupancy(), BrokenFilter())
+    bad = Configuration(toy_scenario.case(case_id="toy_01"), 0, broken)
     counts = run_batch([good, bad], tmp_path, workers=1, progress=False)
     assert counts == {
         "total": 2,
@@ -237,8 +263,8 @@ def test_batch_rows_errors_and_resume(tmp_path):
     rows = read_rows(tmp_path)
     by_method = {r["method"]: r for r in rows}
     assert by_method["plain_cbf"]["error"] is None
-    assert "unknown method" in by_method["no_such_method"]["error"]
-    assert "Traceback" in by_method["no_such_method"]["traceback"]
+    assert "this filter cannot be built" in by_method["broken"]["error"]
+    assert "Traceback" in by_method["broken"]["traceback"]
     # A torn line (a writer killed mid-row) is ignored; finished rows are skipped on resume.
     with open(tmp_path / "results.jsonl", "a") as f:
         f.write('{"case_id": "torn"')
@@ -282,11 +308,14 @@ def test_cluster_bootstrap_and_summary(tmp_path, capsys):
                     },
                 )
     assert cli(["summarize", str(tmp_path), "--json"]) == 0
-    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    a, b = result["a"], result["b"]
+    result = json.loads(capsys.readouterr().out)  # --json: only the JSON document
+    a, b = result["summary"]["a"]["all"], result["summary"]["b"]["all"]
     assert a["n"] == 50 and a["ci_low"] <= a["safe_rate"] <= a["ci_high"]
     assert a["ci_high"] - a["ci_low"] > 0.1
+    assert a["exact_low"] <= a["safe_rate"] <= a["exact_high"] and a["cases"] == 10
     assert b["safe_rate"] == 1.0 and b["ci_low"] == b["ci_high"] == 1.0
+    # The exact interval over the 10 cases is not zero-width where every episode was safe.
+    assert b["exact_high"] == 1.0 and b["exact_low"] == pytest.approx(0.025 ** (1 / 10))
     assert a["left_workspace_rate"] == pytest.approx(0.2) and b["left_workspace_rate"] is None
     assert (tmp_path / "safe_rate.png").read_bytes()[:4] == b"\x89PNG"
     assert "| a | stack |" in (tmp_path / "summary.md").read_text()

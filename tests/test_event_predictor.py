@@ -212,35 +212,42 @@ def test_oracle_reads_the_robot_absent_future_through_the_schema():
 
 
 def test_pss_oracle_episode_runs_and_its_predictions_are_accepted():
-    from pss_drake.diagrams.episode import run_episode
-    from pss_drake.diagrams.pss import build_pss_oracle_episode
+    from pss_drake.diagrams.episode import build_episode, run_episode
     from pss_drake.scenarios.registry import case_by_id
 
     case = dataclasses.replace(case_by_id("stack_00"), horizon=2.2)
-    episode = build_pss_oracle_episode(case)
+    episode = build_episode(case, "pss_oracle")
     row = run_episode(episode)
     assert row["error"] is None and row["method"] == "pss_oracle" and row["safe"]
     simulator = Simulator(episode.diagram)
     simulator.AdvanceTo(2.05)
-    predictor = episode.diagram.GetSubsystemByName("event_predictor")
+    perception = episode.parts.perception
+    assert perception.camera is None, "the oracle reads exact tracks, not the camera"
+    predictor = perception.predictor
     memory = predictor.memory(predictor.GetMyContextFromRoot(simulator.get_context()))
     assert memory.requests == 2 and memory.accepted == 2
-    tracks = episode.diagram.GetSubsystemByName("privileged_tracks")
+    tracks = perception.tracker
     context = tracks.GetMyContextFromRoot(simulator.get_context())
     assert tracks.GetOutputPort("tracks").Eval(context).tracks[0].times.size > 10
 
 
 def test_camera_chain_feeds_frames_and_tracks_to_the_predictor():
     from pss_drake.diagrams.episode import build_episode
-    from pss_drake.diagrams.pss import oracle_predictor, pss_perception
+    from pss_drake.diagrams.methods import BackupCbf, MethodSpec, Oracle, PredictedOccupancy
     from pss_drake.scenarios.registry import case_by_id
 
-    episode = build_episode(
-        case_by_id("stack_00"), "pss_camera_oracle", perception=pss_perception(oracle_predictor)
+    @dataclasses.dataclass(frozen=True)
+    class OracleBehindTheCamera(Oracle):
+        privileged = False  # the camera and tracker feed it, as they feed the world model
+
+    spec = MethodSpec(
+        "pss_camera_oracle", PredictedOccupancy(OracleBehindTheCamera(), None), BackupCbf()
     )
+    episode = build_episode(case_by_id("stack_00"), spec)
+    perception = episode.parts.perception
     simulator = Simulator(episode.diagram)
     simulator.AdvanceTo(2.05)
-    predictor = episode.diagram.GetSubsystemByName("event_predictor")
+    predictor = perception.predictor
     memory = predictor.memory(predictor.GetMyContextFromRoot(simulator.get_context()))
     assert memory.requests == 2 and memory.accepted >= 1
     assert len(memory.frames) == 16, "camera frames reach the predictor"
@@ -249,10 +256,10 @@ def test_camera_chain_feeds_frames_and_tracks_to_the_predictor():
     # tracker's latest (which move on with every frame after the request at 2.0 s).
     simulator.AdvanceTo(2.3)
     memory = predictor.memory(predictor.GetMyContextFromRoot(simulator.get_context()))
-    occupancy = episode.diagram.GetSubsystemByName("conformal_occupancy")
+    occupancy = perception.occupancy
     root = simulator.get_context()
     read = occupancy.GetInputPort("tracks").Eval(occupancy.GetMyContextFromRoot(root))
-    tracker = episode.diagram.GetSubsystemByName("object_tracker")
+    tracker = perception.tracker
     live = tracker.GetOutputPort("tracks").Eval(tracker.GetMyContextFromRoot(root))
     assert memory.active.t_k == pytest.approx(2.0)
     assert read.t <= memory.active.t_k < live.t
@@ -260,14 +267,14 @@ def test_camera_chain_feeds_frames_and_tracks_to_the_predictor():
 
 
 def test_pss_no_conformal_wires_camera_tracker_and_world_model():
-    from pss_drake.diagrams.methods import METHODS, build_method_episode
+    from pss_drake.diagrams.episode import build_episode
     from pss_drake.scenarios.registry import case_by_id
 
-    assert "pss_no_conformal" in METHODS
-    episode = build_method_episode(case_by_id("ceiling_03"), "pss_no_conformal")
+    episode = build_episode(case_by_id("ceiling_03"), "pss_no_conformal")
+    assert episode.parts.perception.camera is not None
     simulator = Simulator(episode.diagram)
     simulator.AdvanceTo(2.05)
-    predictor = episode.diagram.GetSubsystemByName("event_predictor")
+    predictor = episode.parts.perception.predictor
     assert predictor.predictor.name == "world_model"
     memory = predictor.memory(predictor.GetMyContextFromRoot(simulator.get_context()))
     assert memory.requests == 2 and memory.accepted == 2, memory.last_reason

@@ -127,21 +127,20 @@ def test_initial_state_size_is_checked():
 def test_plant_in_a_diagram_has_no_algebraic_loop(go1_scene, policy):
     from pydrake.systems.primitives import ConstantVectorSource
 
-    from pss_drake.diagrams.go1 import add_go1
+    from pss_drake.diagrams.station import Go1Station
 
     builder = DiagramBuilder()
-    systems = add_go1(builder, go1_scene, policy=policy)
+    station = builder.AddSystem(Go1Station(go1_scene, policy=policy))
     v = builder.AddSystem(ConstantVectorSource(np.zeros(2)))
-    h = builder.AddSystem(ConstantVectorSource(np.zeros(1)))
-    builder.Connect(v.get_output_port(), systems.command.GetInputPort("velocity_command"))
-    builder.Connect(h.get_output_port(), systems.command.GetInputPort("heading_reference"))
+    builder.Connect(v.get_output_port(), station.GetInputPort("velocity_command"))
     diagram = builder.Build()  # raises on an algebraic loop
-    assert not systems.plant.HasAnyDirectFeedthrough()
+    assert not station.plant.HasAnyDirectFeedthrough()
+    assert not station.HasAnyDirectFeedthrough(), "the station's outputs are its state"
     simulator = Simulator(diagram)
     simulator.AdvanceTo(0.5)
-    plant_context = systems.plant.GetMyContextFromRoot(simulator.get_context())
-    pose = systems.plant.GetOutputPort("base_pose").Eval(plant_context)
-    assert 0.2 < pose[2] < 0.4, "standing on zero command"
+    station_context = station.GetMyContextFromRoot(simulator.get_context())
+    pose = station.GetOutputPort("base_pose").Eval(station_context)
+    assert 0.2 < pose[2] < 0.4, "standing on zero command (heading_reference unconnected)"
 
 
 def test_a_user_can_set_the_mujoco_state_in_a_context():

@@ -10,7 +10,7 @@ from nbclient import NotebookClient
 EXPECTED_OUTPUT = {
     "00_walk": "walked",
     "01_build_and_simulate": "predictions accepted",
-    "02_swap_controllers": "compared plain_cbf, backup_cbf, pss",
+    "02_swap_controllers": "the rewired episode is the benchmark's pss: True",
     "03_batch_benchmark": "rerun: 4 skipped, 0 run",
 }
 NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))

@@ -1,6 +1,7 @@
 """The OmniVLA baseline: checkpoint loading, the controller in an episode with a tiny
 random-weight model, and the unavailable method's n/a rows."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -52,7 +53,8 @@ def test_unavailable_checkpoints_say_why(tmp_path, monkeypatch):
 
 
 def test_tiny_model_drives_the_go1_through_the_decoder(tmp_path):
-    from pss_drake.diagrams.omnivla import build_omnivla_episode
+    from pss_drake.diagrams.episode import build_episode
+    from pss_drake.diagrams.methods import METHODS, OmniVla
 
     model = load_omnivla(_checkpoint(tmp_path / "ckpt"))
     assert model.name == "omnivla-edge@7"
@@ -62,16 +64,19 @@ def test_tiny_model_drives_the_go1_through_the_decoder(tmp_path):
     with pytest.raises(ValueError, match="instruction"):
         model.predict(rgb, np.zeros(4), "go left")
 
-    episode = build_omnivla_episode(case_by_id("stack_00"), model=model)
-    assert episode.safety_filter is None
+    spec = dataclasses.replace(METHODS["omnivla"], controller=OmniVla(str(tmp_path / "ckpt")))
+    assert spec.unavailable() is None
+    episode = build_episode(case_by_id("stack_00"), spec)
+    parts = episode.parts
+    assert parts.safety_filter is None and parts.navigator is None
     simulator = Simulator(episode.diagram)
     simulator.AdvanceTo(1.5)
     root = simulator.get_context()
-    controller = episode.systems["controller"]
+    controller = parts.controller
     context = controller.GetMyContextFromRoot(root)
     v, w, updates, failures = context.get_discrete_state(0).get_value()
     assert updates == 3 and failures == 0  # 0.8, 1.13, 1.47 s: 3 Hz after the warm-up
-    camera = episode.systems["camera"]
+    camera = episode.diagram.GetSubsystemByName("rgbd_camera")
     frame = camera.GetOutputPort("rgbd").Eval(camera.GetMyContextFromRoot(root))
     command = controller.GetOutputPort("body_velocity_command").Eval(context)
     assert command[1] == 0.0 and 0.0 <= command[0] <= 0.3 and abs(command[2]) <= 0.3

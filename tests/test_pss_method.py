@@ -5,22 +5,24 @@ import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
 
-from pss_drake.calibration_runs import scenario_index_set, workspace
-from pss_drake.conformal import (
+from pss_drake.calibration import (
     N_CAL,
     CalibrationError,
     CalibrationSet,
     predicted_occupancy,
+    q_hat,
+    scenario_index_set,
     shipped_calibration,
+    workspace,
 )
+from pss_drake.diagrams.episode import build_episode
+from pss_drake.diagrams.methods import METHODS
 from pss_drake.scenarios.registry import SCENARIOS, case_by_id
 
 
 def _calibration(sigma=0.05) -> CalibrationSet:
     parts = {s: scenario_index_set(s) for s in SCENARIOS}
     scores = np.linspace(0.0, 2.0, 100)
-    from pss_drake.conformal import q_hat
-
     return CalibrationSet(
         index_sets=parts,
         sigma={s: np.full(ix.shape, sigma) for s, ix in parts.items()},
@@ -38,24 +40,23 @@ def test_shipped_calibration_is_a_full_calibration_of_every_scenario():
     assert np.isfinite(cal.q_hat), "the shipped calibration must give finite margins"
     assert cal.settings["predictor"] == "world_model"
     assert cal.settings["first_seed"] >= 100
-    # The shipped normaliser: sigma per object and event class, pooled over its times.
-    assert cal.settings["class_split"] and cal.settings["sigma_pooling"] == "row"
+    assert cal.settings["data_policy"] == "pss_no_conformal"
     for s in SCENARIOS:
-        assert cal.index_sets[s].object_ids == scenario_index_set(s, class_split=True).object_ids
-        assert np.all(cal.sigma[s] >= 1e-3)
+        # The shipped normaliser: sigma per object and event class, pooled over its times.
+        assert cal.index_sets[s].object_ids == scenario_index_set(s).object_ids
+        sigma = cal.sigma[s]
+        assert np.all(sigma >= 0.05)
+        assert np.all(sigma == sigma[:, :1, :1]), "one sigma per row"
 
 
 def test_pss_episode_adds_the_calibrated_margin():
-    from pss_drake.diagrams.methods import METHODS
-    from pss_drake.diagrams.pss import build_pss_episode
-
-    assert "pss" in METHODS
     cal = _calibration()
-    episode = build_pss_episode(case_by_id("ceiling_03"), calibration=cal)
+    episode = build_episode(case_by_id("ceiling_03"), METHODS["pss"].with_calibration(cal))
     simulator = Simulator(episode.diagram)
     simulator.AdvanceTo(2.05)
     root = simulator.get_context()
-    occupancy_system = episode.diagram.GetSubsystemByName("conformal_occupancy")
+    perception = episode.parts.perception
+    occupancy_system = perception.occupancy
     assert occupancy_system.calibration is cal.part("ceiling")
     # Answers that keep an object out of the calibrated workspace are looked up as away.
     assert occupancy_system.region == workspace(case_by_id("ceiling_03"))
@@ -70,35 +71,31 @@ def test_pss_episode_adds_the_calibrated_margin():
     np.testing.assert_allclose(
         occupancy.radii[disk] - bare.radii[disk], cal.q_hat * 0.05, rtol=1e-9
     )
-    predictor = episode.diagram.GetSubsystemByName("event_predictor")
-    assert predictor.predictor.name == "world_model"
+    assert perception.predictor.predictor.name == "world_model"
 
 
 def test_pss_methods_hold_violated_rows_and_the_baselines_do_not():
     from pss_drake.cbf import FilterConfig
-    from pss_drake.diagrams.episode import backup_horizon
-    from pss_drake.diagrams.methods import build_method_episode
-    from pss_drake.diagrams.pss import build_pss_episode, pss_filter_config
+    from pss_drake.diagrams.methods import backup_horizon
 
     case = case_by_id("stack_02")
-    assert pss_filter_config(case) == FilterConfig(
+    assert METHODS["pss"].filter_config(case) == FilterConfig(
         backup_horizon=backup_horizon(case), hold_violated=True
     )
-    episodes = {
-        "pss": build_pss_episode(case, calibration=_calibration()),
-        **{m: build_method_episode(case, m) for m in ("pss_no_conformal", "backup_cbf")},
+    specs = {
+        "pss": METHODS["pss"].with_calibration(_calibration()),
+        **{m: METHODS[m] for m in ("pss_no_conformal", "backup_cbf")},
     }
-    held = {m: e.safety_filter.core.config.hold_violated for m, e in episodes.items()}
+    held = {
+        m: build_episode(case, spec).parts.safety_filter.core.config.hold_violated
+        for m, spec in specs.items()
+    }
     assert held == {"pss": True, "pss_no_conformal": True, "backup_cbf": False}
 
 
 def test_pss_needs_a_calibration_of_the_case_scenario():
-    from pss_drake.diagrams.pss import build_pss_episode
-
     parts = {"ceiling": scenario_index_set("ceiling")}
     scores = np.linspace(0.0, 1.0, 40)
-    from pss_drake.conformal import q_hat
-
     ceiling_only = CalibrationSet(
         index_sets=parts,
         sigma={"ceiling": np.full(parts["ceiling"].shape, 0.1)},
@@ -108,7 +105,7 @@ def test_pss_needs_a_calibration_of_the_case_scenario():
         n_train={"ceiling": 1},
     )
     with pytest.raises(CalibrationError, match="no calibrated part 'stack'"):
-        build_pss_episode(case_by_id("stack_00"), calibration=ceiling_only)
+        build_episode(case_by_id("stack_00"), METHODS["pss"].with_calibration(ceiling_only))
 
 
 def test_demo_trace_finds_the_first_braking_after_the_warm_up():

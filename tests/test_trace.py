@@ -1,7 +1,6 @@
 """Per-episode traces: `pss-drake episode --trace` and `pss-drake plot`."""
 
 import pandas as pd
-import pytest
 
 from pss_drake.diagrams.cli import main
 
@@ -59,60 +58,3 @@ def test_a_baseline_trace_has_clearances_but_no_classes(tmp_path):
     assert not frame["occupancy_whole"].any()
     assert any(c.endswith("_clearance") for c in frame.columns)
     assert not any(c.endswith("_class") for c in frame.columns)
-
-
-def _still_trace():
-    """Five samples 0.5 s apart: moving, braked on the whole plane, held by the target's
-    lost disk twice, then by a block's disk of a trace without classes."""
-    return pd.DataFrame(
-        {
-            "t": [0.0, 0.5, 1.0, 1.5, 2.0],
-            "speed": [0.6, 0.0, 0.05, 0.02, 0.0],
-            "occupancy_whole": [False, True, False, False, False],
-            "nearest": ["target", "", "target", "target", "block0"],
-            "target_class": ["moving", "", "lost", "lost", "still"],
-        }
-    )
-
-
-def test_standstill_adds_up_still_time_by_the_disk_that_held_the_robot():
-    from pss_drake.diagrams.standstill import STILL_SPEED, WHOLE_PLANE, standstill
-
-    assert STILL_SPEED == 0.1
-    trace = _still_trace()
-    # A sample stands for the 0.5 s to the next; the last for none (left out).
-    assert standstill(trace) == {"target:lost": 1.0, WHOLE_PLANE: 0.5}
-    assert standstill(trace, after=1.2) == {"target:lost": 0.5}
-    assert standstill(trace, speed_below=0.03) == {
-        WHOLE_PLANE: 0.5,
-        "target:lost": 0.5,
-    }
-    baseline = trace.drop(columns=["occupancy_whole", "nearest", "target_class"])
-    assert standstill(baseline) == {"none": 1.5}
-    # The block's disk, in a trace without its class, holds the robot once it stands there.
-    assert standstill(pd.concat([trace, trace.tail(1).assign(t=2.5)])) == {
-        "target:lost": 1.0,
-        WHOLE_PLANE: 0.5,
-        "block0": 0.5,
-    }
-    with pytest.raises(ValueError, match="no 'speed' column"):
-        standstill(trace.drop(columns=["speed"]))
-    with pytest.raises(ValueError, match="must not decrease"):
-        standstill(trace.iloc[::-1])
-    with pytest.raises(ValueError, match="speed_below"):
-        standstill(trace, speed_below=0.0)
-
-
-def test_standstill_command_prints_each_trace_and_the_total(tmp_path, capsys):
-    import json
-
-    first, second = tmp_path / "a.parquet", tmp_path / "b.parquet"
-    _still_trace().to_parquet(first)
-    _still_trace().to_parquet(second)
-    assert main(["standstill", str(first), str(second), "--after", "0.2"]) == 0
-    out = capsys.readouterr().out
-    assert "a: still 1.5 s (target:lost 1.0 s, whole plane 0.5 s)" in out
-    assert "2 trace(s), still 3.0 s after 0.2 s" in out and "target:lost 2.0 s" in out
-    assert main(["standstill", str(first), "--json"]) == 0
-    report = json.loads(capsys.readouterr().out)
-    assert report["total"] == {"target:lost": 1.0, "whole plane": 0.5}

@@ -75,10 +75,9 @@ def test_walk_command_writes_its_plot(tmp_path, capsys):
     assert str(png) in capsys.readouterr().out
 
 
-def test_bench_locomotion_prints_json_last(capsys):
+def test_bench_locomotion_prints_only_json(capsys):
     assert cli(["bench", "locomotion", "--episodes", "1", "--duration", "12", "--json"]) == 0
-    last = capsys.readouterr().out.strip().splitlines()[-1]
-    result = json.loads(last)
+    result = json.loads(capsys.readouterr().out)
     assert {
         "falls",
         "tracking_rmse",

@@ -1,19 +1,13 @@
-"""Calibration trajectories: what the predictor answered along an episode, where the objects
-truly went, and the conformal error entries that makes (:mod:`pss_drake.conformal`).
+"""Calibration records: what the predictor answered along an episode, where the objects truly
+went, and the conformal error entries and event classes that makes.
 
-A *calibration trajectory* is one closed-loop episode of a case drawn with a fresh seed
-(:data:`CALIBRATION_SEED` onwards; never the benchmark's
-:data:`~pss_drake.scenarios.registry.CASE_SEED` nor the world model's prior seeds), run over
-the whole horizon. While it runs, a :class:`RecordingPredictor` keeps every answer of the
-backend with the tracks it was made from, and the simulator's object states are sampled
-every :data:`TRUTH_PERIOD`. Afterwards :func:`trajectory_errors` evaluates every answer
-exactly as :func:`~pss_drake.conformal.predicted_occupancy` does (same forecast, same disk
+While a calibration trajectory runs, a :class:`RecordingPredictor` keeps every answer of the
+backend with the tracks it was made from, and the simulator's object states are sampled every
+:data:`TRUTH_PERIOD`. Afterwards :func:`trajectory_errors` evaluates every answer exactly as
+:func:`~pss_drake.calibration.occupancy.predicted_occupancy` does (same forecast, same disk
 nodes) against the true planar centre and height at every (object, ``t_k``, ``s``) of the
-scenario's index set (:func:`scenario_index_set`), within the robot's workspace
-(:func:`workspace`): an object that has rolled or fallen out of the robot's reach needs no
-cover.
-
-The episode runner (camera, tracker, predictor, filter, Drake) is
+scenario's index set, within the robot's workspace: an object that has rolled or fallen out of
+the robot's reach needs no cover. The episode runner (Drake) is
 :mod:`pss_drake.diagrams.calibration`; this module has no Drake in it.
 """
 
@@ -27,55 +21,18 @@ from dataclasses import asdict, dataclass
 import mujoco
 import numpy as np
 
-from pss_drake.conformal import (
-    EVENT_CLASSES,
-    TIME_TOLERANCE,
-    IndexSet,
-    Region,
-    answer_classes,
-    class_keys,
-    index_set_config,
-    position_errors,
-    within_reach,
-)
+from pss_drake.calibration.classes import within_reach
+from pss_drake.calibration.conformal import position_errors
+from pss_drake.calibration.index_set import EVENT_CLASSES, TIME_TOLERANCE, IndexSet, Region
+from pss_drake.calibration.occupancy import answer_classes
 from pss_drake.events import EventPrediction, ObjectEvent, ObjectTrack, Tracks
 from pss_drake.motion import ForecastError, MotionConfig, disk_nodes, forecast
 from pss_drake.mujoco_world import INTEGRATION, geom_aabbs, subtree_geoms
 from pss_drake.predictors.base import PredictionRequest, Predictor
 from pss_drake.scenarios.base import SceneObject
 
-CALIBRATION_SEED = 100
-"""First seed of the calibration cases (the benchmark uses
-:data:`~pss_drake.scenarios.registry.CASE_SEED`, the world model's prior seeds 1-3)."""
 TRUTH_PERIOD = 0.1
 """The true object states are sampled this often, s (the index set's times are on it)."""
-WORKSPACE_MARGIN = 1.0
-"""The workspace reaches this far behind the start and past the goal, m."""
-WORKSPACE_HALF_WIDTH = 1.0
-"""... and this far either side of the route line, m. Narrower than where the robot goes:
-the waypoint planner's detours round a disk are as wide as the disk (see :func:`workspace`)."""
-CALIBRATED_OBJECTS = {
-    "ceiling": ("panel",),
-    "stack": ("block0", "block1", "block2", "block3", "target", "ball"),
-    "dominoes": ("slab0", "slab1", "slab2", "slab3", "ball"),
-}
-"""Every object id a scenario's case generator can produce (a case holds a subset: 2-4
-blocks or slabs); an object a case lacks has nothing to cover, error 0."""
-
-
-def scenario_index_set(scenario: str, *, class_split: bool = False) -> IndexSet:
-    """The index set of a benchmark scenario: its objects and grids
-    (:func:`~pss_drake.conformal.index_set_config`); with ``class_split``, one row per object
-    and event class (:func:`~pss_drake.conformal.class_keys`)."""
-    if scenario not in CALIBRATED_OBJECTS:
-        raise ValueError(
-            f"no calibrated objects for scenario {scenario!r}; choose from "
-            f"{tuple(CALIBRATED_OBJECTS)}"
-        )
-    objects = CALIBRATED_OBJECTS[scenario]
-    return IndexSet.from_config(
-        index_set_config(scenario), class_keys(objects) if class_split else objects
-    )
 
 
 @dataclass(frozen=True, eq=False)
@@ -114,7 +71,7 @@ def answers_to_json(
     """Everything :func:`trajectory_classes` reads, as JSON: every answer with the tracks it
     was made from, the inventory the episode's occupancy used and the workspace. A saved
     trajectory keeps it so that its event classes can be recomputed when the class rules
-    change (:func:`answers_from_json`), without running the episode again."""
+    change, without running the episode again (:func:`answers_from_json` reads it back)."""
     return json.dumps(
         {
             "inventory": [asdict(o) for o in inventory],
@@ -264,21 +221,6 @@ def object_truth(
     return ObjectTruth(tuple(o.object_id for o in objects), times, xy, lowest)
 
 
-def workspace(case) -> Region:
-    """The planar region the calibration covers in an episode of ``case``: ``(x_min, x_max,
-    y_max)``, from :data:`WORKSPACE_MARGIN` behind the start to as far past the goal, within
-    :data:`WORKSPACE_HALF_WIDTH` of the route line. Meant as where the robot can reach, an
-    assumption about the closed loop that does not hold: each result row's
-    ``max_route_offset`` measures it, and in the 2026-12-14 benchmark the robot's body left
-    this region in 86.7 % of the ``pss`` episodes (the waypoint planner's detours round a disk
-    are as wide as the disk). Objects met out there are not covered by the guarantee."""
-    return (
-        float(case.start_x) - WORKSPACE_MARGIN,
-        float(case.goal[0]) + WORKSPACE_MARGIN,
-        WORKSPACE_HALF_WIDTH,
-    )
-
-
 def trajectory_errors(
     records: Sequence[PredictionRecord],
     truth: ObjectTruth,
@@ -288,7 +230,7 @@ def trajectory_errors(
     region: Region | None = None,
 ) -> np.ndarray:
     """Error entries ``(n_obj, n_obs, n_fut)`` of one trajectory (see
-    :func:`~pss_drake.conformal.position_errors`).
+    :func:`~pss_drake.calibration.conformal.position_errors`).
 
     For each observation time of the index set the answer made at it is forecast on
     ``[0, *future_times]`` (the occupancy's nodes) and compared with the truth at
@@ -297,9 +239,10 @@ def trajectory_errors(
     it is low but the answer has no disk there or no answer was made at ``t_k``. An invalid
     answer (or one the motion model cannot forecast) is the whole plane, which covers
     everything: 0. An index-set object the case lacks has nothing to cover (0). Entries past
-    the horizon (or past the truth) are NaN. With ``region`` (:func:`workspace`), an object
-    truly outside it (no part of its footprint within reach of the robot) needs no cover
-    either (0): the guarantee covers the robot's workspace.
+    the horizon (or past the truth) are NaN. With ``region`` (the workspace,
+    :func:`~pss_drake.calibration.index_set.workspace`), an object truly outside it (no part of
+    its footprint within reach of the robot) needs no cover either (0): the guarantee covers
+    the robot's workspace.
     """
     config = config if config is not None else MotionConfig()
     n_obj, n_obs, n_fut = index_set.shape
@@ -353,14 +296,14 @@ def trajectory_classes(
     config: MotionConfig | None = None,
 ) -> np.ndarray:
     """The event class of every answer at the index set's observation times, ``(n_obj,
-    n_obs)`` indices into :data:`~pss_drake.conformal.EVENT_CLASSES`
-    (:func:`~pss_drake.conformal.answer_class`), laid out as :func:`trajectory_errors`. An
+    n_obs)`` indices into :data:`~pss_drake.calibration.index_set.EVENT_CLASSES`
+    (:func:`~pss_drake.calibration.classes.answer_class`), laid out as :func:`trajectory_errors`. An
     object without an answer at ``t_k`` (no record, an invalid answer, an object the case
     lacks) is filed as still: its entries are then +inf (no answer) or 0 (whole plane,
     absent), so its row changes no sigma it should not, and a missing answer still scores +inf.
-    With ``region`` (:func:`workspace`, as the occupancy is given it), an answer that keeps an
-    object out of it is ``away`` (:func:`~pss_drake.conformal.answer_classes`); one the motion
-    model cannot forecast is the whole plane, filed as still.
+    With ``region`` (the workspace, as the occupancy is given it), an answer that keeps an
+    object out of it is ``away`` (:func:`~pss_drake.calibration.occupancy.answer_classes`); one
+    the motion model cannot forecast is the whole plane, filed as still.
     """
     config = config if config is not None else MotionConfig()
     n_obj, n_obs, _ = index_set.shape

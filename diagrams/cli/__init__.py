@@ -1,0 +1,173 @@
+"""The ``pss-drake`` command line: one subcommand per thing a user does.
+
+Each subcommand is a module of this package with ``add_arguments(parser)`` and ``main(args)``;
+only the chosen one is imported, so ``pss-drake --help`` starts without the simulator. A bad
+argument, an unknown name or a missing file is one line on stderr and exit status 2; with
+``--json`` a command prints exactly one JSON document on stdout (messages go to stderr).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import math
+import sys
+from pathlib import Path
+
+COMMANDS = {
+    "assets": ("assets", "fetch and verify the Go1 model and policy"),
+    "cases": ("cases", "list, regenerate and probe the base cases"),
+    "walk": ("walk", "the Go1 walks a velocity profile; writes a replay and a plot"),
+    "demo": ("demo", "the ceiling case with backup_cbf and pss: replays, speed trace, summary"),
+    "episode": ("episode", "run one episode and print its row"),
+    "benchmark": ("benchmark", "run many episodes into a resumable results folder"),
+    "summarize": ("summarize", "safe rates with intervals, table and chart of a results folder"),
+    "calibrate": ("calibrate", "conformal calibration from fresh-seed trajectories, and coverage"),
+    "plot": ("plot", "plot an episode trace written by `episode --trace`"),
+    "bench": ("bench", "benchmarks that print figures (locomotion, filter)"),
+}
+"""Subcommands: their module in this package and one line of help."""
+USAGE_ERROR = 2
+"""The exit status of a refused command line."""
+
+
+class CliError(Exception):
+    """A command line that cannot be carried out: printed as one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """Argument errors as one line (the usage is a ``--help`` away)."""
+
+    def error(self, message: str):
+        self.exit(USAGE_ERROR, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def positive_int(text: str) -> int:
+    """An argparse type: an integer ≥ 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def non_negative_int(text: str) -> int:
+    """An argparse type: an integer ≥ 0."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be at least 0, got {value}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """An argparse type: a finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number above 0, got {text}")
+    return value
+
+
+def probability(text: str) -> float:
+    """An argparse type: a number strictly between 0 and 1."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0.0 < value < 1.0:
+        raise argparse.ArgumentTypeError(f"must lie strictly between 0 and 1, got {text}")
+    return value
+
+
+def writable_folder(path: Path) -> Path:
+    """``path`` as a folder this process can write into (made if missing); :class:`CliError`
+    saying why not, before any work is done."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".pss-drake-write-check"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as error:
+        raise CliError(f"cannot write to {path}: {error.strerror or error}") from None
+    return path
+
+
+def emit(args: argparse.Namespace, payload, text: str | None = None) -> None:
+    """Print a command's result: ``payload`` as one JSON document with ``--json``, else
+    ``text`` (or nothing)."""
+    if getattr(args, "json", False):
+        print(json.dumps(payload, indent=1, default=str))
+    elif text:
+        print(text)
+
+
+def say(args: argparse.Namespace, text: str) -> None:
+    """A message to the user: on stdout, or on stderr with ``--json`` (stdout holds only the
+    JSON document)."""
+    print(text, file=sys.stderr if getattr(args, "json", False) else sys.stdout)
+
+
+def add_json(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--json", action="store_true", help="print only one JSON document on stdout"
+    )
+
+
+def _chosen(argv: list[str]) -> str | None:
+    """The subcommand named in ``argv`` (None if none is)."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The parser; only the subcommand that ``argv`` names gets its arguments (and its
+    module imported)."""
+    from pss_drake import __version__
+
+    parser = _Parser(
+        prog="pss-drake",
+        description="Predictive Semantic Safety for a Go1 in MuJoCo, as Drake systems.",
+    )
+    parser.add_argument("--version", action="version", version=f"pss-drake {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    chosen = _chosen(sys.argv[1:] if argv is None else argv)
+    for name, (module, help_text) in COMMANDS.items():
+        command = sub.add_parser(name, help=help_text, description=help_text)
+        command.set_defaults(_module=module)
+        if name == chosen:
+            importlib.import_module(f"{__name__}.{module}").add_arguments(command)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from pss_drake import use_headless_gl
+
+    use_headless_gl()  # before anything imports mujoco
+    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        args = build_parser(argv).parse_args(argv)
+    except SystemExit as done:  # --help, --version, or a refused argument
+        return int(done.code or 0)
+    module = importlib.import_module(f"{__name__}.{args._module}")
+    from pss_drake.assets import AssetError
+    from pss_drake.calibration import CalibrationError
+
+    try:
+        return int(module.main(args) or 0)
+    except (CliError, AssetError, CalibrationError) as error:
+        print(f"pss-drake {args.command}: error: {error}", file=sys.stderr)
+        return USAGE_ERROR
+    except KeyboardInterrupt:
+        print(f"pss-drake {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,95 @@
+"""``pss-drake bench locomotion|filter``: benchmarks that print figures (medians, ratios)."""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from . import CliError, add_json, emit, non_negative_int, positive_float, positive_int
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="bench", required=True, metavar="BENCH")
+    walk = sub.add_parser(
+        "locomotion",
+        help="falls, tracking, braking and speed of the walking Go1",
+        description="falls, tracking, braking and speed of the walking Go1",
+    )
+    walk.add_argument("--episodes", type=positive_int, default=50, help="random sequences")
+    walk.add_argument("--duration", type=positive_float, default=20.0, help="seconds each")
+    walk.add_argument("--seed", type=non_negative_int, default=0)
+    add_json(walk)
+    cbf = sub.add_parser(
+        "filter",
+        help="per-tick latency of the Backup CBF filter (rows + QP), OSQP and DAQP",
+        description="per-tick latency of the Backup CBF filter (rows + QP), OSQP and DAQP",
+    )
+    cbf.add_argument("--ticks", type=positive_int, default=1000, help="timed ticks per case")
+    cbf.add_argument("--seed", type=non_negative_int, default=0, help="scene seed")
+    cbf.add_argument(
+        "--repeat", type=positive_int, default=3, help="timed passes per case; the quietest is kept"
+    )
+    cbf.add_argument(
+        "--no-system", action="store_true", help="skip the Drake system timings (core only)"
+    )
+    add_json(cbf)
+
+
+def main(args: argparse.Namespace) -> int:
+    return _locomotion(args) if args.bench == "locomotion" else _filter(args)
+
+
+def _locomotion(args: argparse.Namespace) -> int:
+    from pss_drake.diagrams.bench_locomotion import run
+
+    result = run(args.episodes, args.duration, args.seed, progress=True)
+    lines = [
+        f"episodes            {result['episodes']} x {result['duration_s']:.0f} s",
+        f"falls               {result['falls']}",
+        f"tracking RMSE       {result['tracking_rmse']:.3f} m/s (0.2 s average;"
+        f" raw {result['tracking_rmse_raw']:.3f})",
+    ]
+    if result["brakes"]:
+        lines.append(
+            f"brake time          median {result['brake_time_median']:.2f} s,"
+            f" p95 {result['brake_time_p95']:.2f} s over {result['brakes']} brakes"
+        )
+    else:
+        lines.append(
+            "brake time          no hard brake in these sequences (use a longer --duration)"
+        )
+    lines.append(f"real-time factor    {result['realtime_factor']:.1f}x")
+    emit(args, result, "\n".join(lines))
+    return 0
+
+
+def _filter(args: argparse.Namespace) -> int:
+    from pss_drake.diagrams.bench_filter import ROW_TARGETS, bench
+
+    if args.ticks < 10:
+        raise CliError(f"--ticks must be at least 10, got {args.ticks}")
+    figures, table = bench(args.ticks, args.repeat, args.seed, system=not args.no_system)
+    lines = [
+        f"Backup CBF filter tick latency, {args.ticks} ticks per case, quietest of "
+        f"{args.repeat} passes (µs; rows + QP)",
+        f"{'rows':>12} {'backend':>7} {'core med':>9} {'core p99':>9}"
+        f" {'sys med':>9} {'sys p99':>9} {'QP rows':>8} {'fallback':>8}",
+    ]
+    for rows, backend, core_us, system_us, info in table:
+        rows_text = f"{info['rows_min']}–{info['rows_max']}"
+        line = f"{rows_text:>12} {backend:>7} {np.median(core_us):9.1f}"
+        line += f" {np.percentile(core_us, 99):9.1f}"
+        if system_us is not None:
+            line += f" {np.median(system_us):9.1f} {np.percentile(system_us, 99):9.1f}"
+        else:
+            line += f" {'-':>9} {'-':>9}"
+        line += f" {info['qp_rows_median']:8.0f} {figures[f'fallback_ticks_{rows}_{backend}']:8d}"
+        lines.append(line)
+    for rows in ROW_TARGETS:
+        lines.append(
+            f"{rows} rows: OSQP/DAQP median ratio {figures[f'osqp_daqp_ratio_{rows}']:.2f}, "
+            f"filter active on {figures[f'intervened_fraction_{rows}']:.0%} of ticks"
+        )
+    emit(args, figures, "\n".join(lines))
+    return 0

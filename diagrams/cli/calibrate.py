@@ -1,0 +1,137 @@
+"""``pss-drake calibrate``: calibration trajectories, the conformal calibration set and its
+held-out coverage (:func:`pss_drake.diagrams.calibration.calibrate`)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+from . import CliError, add_json, emit, non_negative_int, positive_int, probability, say
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from pss_drake.calibration.conformal import DELTA, N_CAL
+    from pss_drake.calibration.trajectories import (
+        CALIBRATION_SEED,
+        DATA_POLICY,
+        N_TEST,
+        N_TRAIN,
+        POLICIES,
+    )
+
+    parser.add_argument(
+        "--dir", type=Path, default=Path("out/calibration"), help="trajectory folder (resumable)"
+    )
+    parser.add_argument("--n-train", type=positive_int, default=N_TRAIN, help="sigma trajectories")
+    parser.add_argument("--n-cal", type=positive_int, default=N_CAL, help="score trajectories")
+    parser.add_argument(
+        "--seed", type=non_negative_int, default=CALIBRATION_SEED, help="first case seed"
+    )
+    parser.add_argument("--delta", type=probability, default=DELTA, help="miscoverage level")
+    parser.add_argument("--workers", type=positive_int, default=1)
+    parser.add_argument(
+        "--out", type=Path, default=None, help="calibration file (default: DIR/calibration.json)"
+    )
+    parser.add_argument(
+        "--coverage",
+        action="store_true",
+        help="also run held-out trajectories and report empirical joint coverage",
+    )
+    parser.add_argument("--n-test", type=positive_int, default=N_TEST, help="held-out trajectories")
+    parser.add_argument(
+        "--calibration",
+        type=Path,
+        default=None,
+        help="check this calibration file's coverage instead of calibrating",
+    )
+    parser.add_argument(
+        "--resplits",
+        type=non_negative_int,
+        default=0,
+        metavar="K",
+        help="with --coverage: also shuffle the calibration and held-out scores K times"
+        " (sigma fixed), recalibrate q_hat on each shuffle's first N_cal and report the spread"
+        " of the others' coverage",
+    )
+    parser.add_argument(
+        "--policy",
+        choices=POLICIES,
+        default=DATA_POLICY,
+        help=f"the closed loop of the held-out trajectories: {DATA_POLICY} (the data policy,"
+        " default), or pss running with --calibration FILE in the loop, for --coverage of FILE"
+        " where it is used (use a --dir of its own)",
+    )
+    add_json(parser)
+
+
+def _text(figures: dict) -> str:
+    q = figures["q_hat"]
+    lines = [f"calibration: {figures['calibration']}"]
+    lines.append(
+        f"q_hat = {q:.3f} (joint; delta {figures['delta']}, N_cal {figures['n_cal']}, "
+        f"N_train {sum(figures['n_train'].values())})"
+        if math.isfinite(q)
+        else "q_hat = inf: too few calibration trajectories or too many uncovered"
+    )
+    for k, v in figures["scores_per_part"].items():
+        lines.append(f"  {k:9s} {v['n']:4d} scores, median {v['median']}, infinite {v['infinite']}")
+    for k, v in figures.get("latency", {}).items():
+        lines.append(
+            f"  predictor latency {k:9s} median {v['median_ms']:.1f} ms, p95 {v['p95_ms']:.1f}"
+            f" ms, p99 {v['p99_ms']:.1f} ms over {v['n']} answers"
+        )
+    if "answers" in figures:
+        lines.append(f"  invalid answers {figures['invalid_answers']} of {figures['answers']}")
+    if "coverage" in figures:
+        lines.append(
+            f"held-out trajectories run by {figures['coverage_policy']}; coverage of the entries"
+            " before the robot's first hazard contact"
+        )
+        for k, c in figures["coverage"].items():
+            lo, hi = c["interval"]
+            lines.append(
+                f"coverage {k:9s} {c['covered']}/{c['n']} = {c['rate']:.3f} "
+                f"(95 % Clopper-Pearson [{lo:.3f}, {hi:.3f}])"
+            )
+    if "resplit_coverage" in figures:
+        r = figures["resplit_coverage"]
+        lines.append(
+            f"coverage over {r['resplits']} random re-splits ({r['n_cal']} calibration, "
+            f"{r['n_test']} held out): mean {r['mean']:.3f}, 5-95 % {r['p05']:.3f}-"
+            f"{r['p95']:.3f}, below {1 - figures['delta']:.2f} in {100 * r['below_target']:.0f} %"
+        )
+    return "\n".join(lines)
+
+
+def main(args: argparse.Namespace) -> int:
+    from pss_drake.diagrams.calibration import calibrate
+
+    from . import writable_folder
+
+    if args.calibration is not None and not args.calibration.is_file():
+        raise CliError(f"no calibration file {args.calibration}")
+    writable_folder(args.dir)
+    if args.out is not None:
+        writable_folder(args.out.parent)
+    try:
+        figures = calibrate(
+            args.dir,
+            n_train=args.n_train,
+            n_cal=args.n_cal,
+            n_test=args.n_test,
+            seed0=args.seed,
+            delta=args.delta,
+            workers=args.workers,
+            out=args.out,
+            calibration=args.calibration,
+            coverage=args.coverage,
+            resplits=args.resplits,
+            policy=args.policy,
+        )
+    except ValueError as error:
+        raise CliError(str(error)) from None
+    if args.json:
+        say(args, f"calibration: {figures['calibration']}")
+    emit(args, figures, _text(figures))
+    return 0
