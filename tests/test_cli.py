@@ -72,3 +72,13 @@ def test_an_episode_row_as_json(capsys):
     row = json.loads(capsys.readouterr().out)
     assert row["case_id"] == "stack_00_p0" and row["method"] == "backup_cbf"
     assert row["sim_time"] == pytest.approx(0.2) and row["error"] is None
+
+
+def test_bench_startup_prints_its_figures(capsys):
+    assert main(["bench", "startup", "--repeat", "2", "--json"]) == 0
+    figures = json.loads(capsys.readouterr().out)
+    assert figures["repeat"] == 2 and "--help" in figures["command"]
+    assert figures["help_median_s"] > 0 and figures["import_numpy_median_s"] > 0
+    assert figures["ratio_median"] == pytest.approx(
+        figures["help_median_s"] / figures["import_numpy_median_s"]
+    )

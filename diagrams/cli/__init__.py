@@ -25,7 +25,7 @@ COMMANDS = {
     "summarize": ("summarize", "safe rates with intervals, table and chart of a results folder"),
     "calibrate": ("calibrate", "conformal calibration from fresh-seed trajectories, and coverage"),
     "plot": ("plot", "plot an episode trace written by `episode --trace`"),
-    "bench": ("bench", "benchmarks that print figures (locomotion, filter)"),
+    "bench": ("bench", "benchmarks that print figures (locomotion, filter, startup)"),
 }
 """Subcommands: their module in this package and one line of help."""
 USAGE_ERROR = 2
@@ -168,6 +168,3 @@ def main(argv: list[str] | None = None) -> int:
         print(f"pss-drake {args.command}: interrupted", file=sys.stderr)
         return 130
 
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -1,4 +1,5 @@
-"""``pss-drake bench locomotion|filter``: benchmarks that print figures (medians, ratios)."""
+"""``pss-drake bench locomotion|filter|startup``: benchmarks that print figures (medians,
+ratios)."""
 
 from __future__ import annotations
 
@@ -34,10 +35,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--no-system", action="store_true", help="skip the Drake system timings (core only)"
     )
     add_json(cbf)
+    start = sub.add_parser(
+        "startup",
+        help="how fast `pss-drake --help` starts, against `python -c 'import numpy'`",
+        description="how fast `pss-drake --help` starts, against `python -c 'import numpy'`",
+    )
+    start.add_argument("--repeat", type=positive_int, default=20, help="timed runs of each")
+    add_json(start)
 
 
 def main(args: argparse.Namespace) -> int:
-    return _locomotion(args) if args.bench == "locomotion" else _filter(args)
+    return {"locomotion": _locomotion, "filter": _filter, "startup": _startup}[args.bench](args)
+
+
+def _startup(args: argparse.Namespace) -> int:
+    from pss_drake.diagrams.bench_startup import bench
+
+    figures = bench(args.repeat)
+    text = (
+        f"pss-drake --help: median {1e3 * figures['help_median_s']:.0f} ms, p90"
+        f" {1e3 * figures['help_p90_s']:.0f} ms; python -c 'import numpy': median"
+        f" {1e3 * figures['import_numpy_median_s']:.0f} ms ({args.repeat} runs each);"
+        f" ratio {figures['ratio_median']:.2f}"
+    )
+    emit(args, figures, text)
+    return 0
 
 
 def _locomotion(args: argparse.Namespace) -> int:
