@@ -7,7 +7,7 @@ PIP    := $(PY) -m pip --disable-pip-version-check -q
 # multi-GB CUDA build, while 2.13.0 resolves to the CPU build.
 TORCH  ?= torch==2.13.0
 
-.PHONY: demo test lint format assets bench benchmark calibrate clean
+.PHONY: demo test lint format assets bench benchmark calibrate pictures clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -28,6 +28,7 @@ assets: $(VENV)/.installed
 demo: $(VENV)/.installed assets
 	MUJOCO_GL=egl $(VENV)/bin/pss-drake walk --out out/walk
 	MUJOCO_GL=egl $(VENV)/bin/pss-drake demo --out out/demo
+	cp out/demo/ceiling_00_speed.png out/walk/walk_velocity.png docs/
 
 test: $(VENV)/.installed-dev assets
 	$(VENV)/bin/ruff check .
@@ -42,17 +43,29 @@ format: $(VENV)/.installed-dev
 	$(VENV)/bin/ruff check --fix .
 
 bench: $(VENV)/.installed assets
-	$(VENV)/bin/pss-drake bench locomotion --json
-	$(VENV)/bin/pss-drake bench filter --json
+	$(VENV)/bin/pss-drake bench locomotion
+	$(VENV)/bin/pss-drake bench filter
+	$(VENV)/bin/pss-drake bench startup
 
 clean:
 	rm -rf $(VENV) out build *.egg-info .pytest_cache .ruff_cache
 
-# The full benchmark (every method x 150 configurations, ~20 min on 2 cores) and its summary.
+# The full benchmark (every method x 150 configurations, ~9 min on 2 cores) and its summary.
 benchmark: $(VENV)/.installed assets
 	MUJOCO_GL=egl $(VENV)/bin/pss-drake benchmark --methods plain_cbf backup_cbf pss pss_no_conformal pss_oracle omnivla --workers 2 --out out/benchmark
 	$(VENV)/bin/pss-drake summarize out/benchmark
+	cp out/benchmark/results.csv docs/benchmark_results.csv
+	cp out/benchmark/summary.md docs/benchmark_summary.md
+	cp out/benchmark/headline.md docs/benchmark_headline.md
+	cp out/benchmark/safe_rate.png docs/benchmark_safe_rate.png
 
 # The shipped conformal calibration (1480 trajectories, ~60 min on 2 cores) and its coverage.
 calibrate: $(VENV)/.installed assets
 	MUJOCO_GL=egl $(VENV)/bin/pss-drake calibrate --workers 2 --coverage --resplits 1000 --out models/calibration.json
+
+# The README's Meshcat picture: a frame of ceiling_00's pss replay, rendered by Debian's
+# chromium (apt-get install chromium) headless with software WebGL.
+CHROMIUM ?= chromium
+pictures: $(VENV)/.installed assets
+	MUJOCO_GL=egl $(VENV)/bin/pss-drake episode ceiling_00 --method pss --full --meshcat-html out/pictures/ceiling_00_pss.html
+	$(CHROMIUM) --headless --no-sandbox --no-first-run --disable-background-networking --disable-component-update --disable-sync --user-data-dir=out/pictures/chromium --enable-unsafe-swiftshader --use-angle=swiftshader --window-size=1280,800 --virtual-time-budget=9000 --screenshot=docs/meshcat_ceiling_00.png file://$(CURDIR)/out/pictures/ceiling_00_pss.html

@@ -308,7 +308,7 @@ def fresh_seed_conflicts(case_seed: int) -> list[str]:
     ``k`` uses seed ``case_seed + k``, which must be none the calibration trajectories or the
     world model's timing prior drew cases from."""
     from pss_drake.calibration.trajectories import CALIBRATION_SEED, CALIBRATION_SEED_SPAN
-    from pss_drake.predictors.world_model import PRIOR_SEEDS
+    from pss_drake.predictors.release_prior import PRIOR_SEEDS
     from pss_drake.scenarios.registry import SCENARIOS
 
     calibration = range(CALIBRATION_SEED, CALIBRATION_SEED + CALIBRATION_SEED_SPAN)

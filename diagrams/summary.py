@@ -158,6 +158,41 @@ def markdown_table(summary: dict) -> str:
     return "\n".join(lines)
 
 
+PAPER_SAFE_RATES = {
+    "pss": 0.993,
+    "pss_no_conformal": 0.987,
+    "backup_cbf": 0.433,
+    "omnivla": 0.373,
+    "plain_cbf": 0.200,
+}
+"""The paper's safe rates on its own benchmark (150 episodes per method), for comparison."""
+HEADLINE_ORDER = ("pss", "pss_no_conformal", "pss_oracle", "backup_cbf", "plain_cbf", "omnivla")
+
+
+def headline_table(summary: dict) -> str:
+    """One line per method: safe rate with its exact interval over base cases, goal rates of
+    benign and hazardous episodes, and the paper's safe rate where it has one."""
+    lines = [
+        "| method | safe | 95 % exact (cases) | goal, benign | goal, hazardous | paper: safe |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    names = [m for m in HEADLINE_ORDER if m in summary] + sorted(set(summary) - set(HEADLINE_ORDER))
+    for method in names:
+        g = summary[method]
+        paper = _pct(PAPER_SAFE_RATES.get(method)) if method in PAPER_SAFE_RATES else "–"
+        if g["all"].get("unavailable"):
+            lines.append(f"| {method} | n/a (no checkpoint) | | | | {paper} |")
+            continue
+        a = g["all"]
+        safe = f"{_pct(a['safe_rate'])} ({round(a['safe_rate'] * a['n'])}/{a['n']})"
+        exact = f"{_pct(a['exact_low'])} – {_pct(a['exact_high'])}"
+        lines.append(
+            f"| {method} | {safe} | {exact} | {_pct(g['benign']['goal_rate'])}"
+            f" | {_pct(g['hazardous']['goal_rate'])} | {paper} |"
+        )
+    return "\n".join(lines)
+
+
 def bar_chart(summary: dict, path: Path) -> Path:
     import matplotlib
 
@@ -242,9 +277,9 @@ def calibration_lines(rows: list[dict]) -> list[str]:
 
 
 def summarize_folder(directory: Path) -> dict:
-    """Summarise a results folder: write ``summary.md``, ``summary.json``, ``safe_rate.png``
-    and ``results.csv`` into it and return ``{"summary", "table", "files"}``; ``ValueError``
-    for a folder without rows."""
+    """Summarise a results folder: write ``headline.md`` (:func:`headline_table`),
+    ``summary.md``, ``summary.json``, ``safe_rate.png`` and ``results.csv`` into it and
+    return ``{"summary", "table", "files"}``; ``ValueError`` for a folder without rows."""
     directory = Path(directory)
     rows = list(latest_rows(directory).values())
     if not rows:
@@ -255,12 +290,14 @@ def summarize_folder(directory: Path) -> dict:
     if notes:
         table += "\n\n" + "\n".join(f"- {line}" for line in notes)
     files = {
+        "headline": directory / "headline.md",
         "table": directory / "summary.md",
         "chart": directory / "safe_rate.png",
         "summary": directory / "summary.json",
         "results": directory / "results.csv",
     }
     files["table"].write_text(table + "\n")
+    files["headline"].write_text(headline_table(summary) + "\n")
     bar_chart(summary, files["chart"])
     files["summary"].write_text(json.dumps(summary, indent=2))
     write_results_csv(rows, files["results"])

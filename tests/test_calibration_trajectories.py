@@ -42,7 +42,7 @@ from pss_drake.calibration.trajectories import (
     save_trajectory,
     trajectory_path,
 )
-from pss_drake.predictors.world_model import PRIOR_SEEDS
+from pss_drake.predictors.release_prior import PRIOR_SEEDS
 from pss_drake.scenarios import registry
 from pss_drake.scenarios.registry import SCENARIOS
 

@@ -10,17 +10,9 @@ import pytest
 
 from pss_drake.events import DISPLACEMENT_DT, ObjectTrack, Tracks
 from pss_drake.predictors.base import PredictionRequest, Predictor
-from pss_drake.predictors.world_model import (
-    ReleasePrior,
-    RolloutConfig,
-    WorldModelConfig,
-    WorldModelPredictor,
-    _ages,
-    _lagged_start,
-    _landing,
-    _poses,
-    load_prior,
-)
+from pss_drake.predictors.release_prior import ReleasePrior, load_prior
+from pss_drake.predictors.rollout import RolloutConfig, _ages, _lagged_start, _landing, _poses
+from pss_drake.predictors.world_model import WorldModelConfig, WorldModelPredictor
 from pss_drake.scenarios import ceiling, registry
 from pss_drake.scenarios.base import SceneObject
 
