@@ -167,4 +167,3 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"pss-drake {args.command}: interrupted", file=sys.stderr)
         return 130
-
