@@ -34,8 +34,7 @@ def runs_in_process(workers: int, pending: int, limit: int = EPISODES_PER_WORKER
     """Whether ``pending`` episodes with ``workers`` workers run in this process: only with
     one worker and at most ``limit`` of them. Every episode leaves ~100 MB behind (its
     diagram and MuJoCo models are not freed), so a long run with one worker still runs in a
-    subprocess that is replaced (a calibration run of 600 trajectories in its own process was
-    killed at 24 GB after 280)."""
+    subprocess that is replaced: in one process, a few hundred episodes fill 24 GB."""
     return workers <= 1 and pending <= limit
 
 
