@@ -1,16 +1,23 @@
 """Batch benchmark runs: many episodes, a local process pool or Ray, resumable rows.
 
-Rows are appended to ``DIR/results.jsonl`` one JSON line each, with a single ``write`` on a
-file opened for appending, so a crash never leaves a half row among whole ones (a torn last
-line from a killed process is ignored on reading). A rerun skips every configuration that
-already has a row without error; an episode that raises becomes an error row carrying its
-traceback (and is tried again on the next run).
+Rows are appended to ``DIR/results.jsonl`` one whole JSON line each, with a single ``write``
+on a file opened for appending. A run killed in the middle of a write can leave a torn last
+line; the next run moves it to ``DIR/results.torn`` and truncates the file to its last whole
+line before it appends anything (:func:`repair_results`), so no row is ever written onto a
+fragment. A rerun skips every configuration that already has a row without error; an episode
+that raises becomes an error row carrying its traceback (and is tried again on the next run).
+One run at a time holds a folder (a lock on ``DIR/.lock``); a second is refused. Worker
+processes end when the process that started them does, and a Ray cluster started here
+listens on the loopback interface only.
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
+import sys
+import threading
 import traceback
 from collections.abc import Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -25,6 +32,12 @@ from pss_drake.scenarios.base import N_POSES, CaseSpec
 from .methods import MethodSpec, method
 
 RESULTS_FILE = "results.jsonl"
+TORN_FILE = "results.torn"
+"""Where a torn last line of the results file is kept (never silently dropped)."""
+LOCK_FILE = ".lock"
+"""Held (``flock``) by the run that writes into a results folder."""
+PARENT_POLL = 0.5
+"""How often a worker process checks that the process that started it is alive, s."""
 EPISODES_PER_WORKER = 25
 """A local worker process is replaced after this many episodes (bounded memory); with one
 worker, up to this many episodes run in this process (:func:`runs_in_process`)."""
@@ -92,6 +105,82 @@ def latest_rows(directory: Path) -> dict[tuple[str, str], dict]:
 
 def _latest(rows: list[dict]) -> dict[tuple[str, str], dict]:
     return {(r["case_id"], r["method"]): r for r in rows}
+
+
+def repair_results(directory: Path) -> str | None:
+    """If ``directory``'s results file ends in a torn line (a writer killed mid-row), move the
+    fragment to :data:`TORN_FILE` and truncate the file after its last whole line; return
+    the fragment (None if the file was whole)."""
+    path = Path(directory) / RESULTS_FILE
+    if not path.exists():
+        return None
+    with open(path, "rb+") as f:
+        data = f.read()
+        if not data or data.endswith(b"\n"):
+            return None
+        keep = data.rfind(b"\n") + 1
+        fragment = data[keep:]
+        with open(Path(directory) / TORN_FILE, "ab") as torn:
+            torn.write(fragment + b"\n")
+            torn.flush()
+            os.fsync(torn.fileno())
+        f.truncate(keep)
+    return fragment.decode(errors="replace")
+
+
+class FolderLock:
+    """An exclusive lock on a results folder for one run (``flock`` on :data:`LOCK_FILE`,
+    released when the process ends, however it ends); :class:`ResultsFolderError` if another
+    process holds it."""
+
+    def __init__(self, directory: Path) -> None:
+        self.path = Path(directory) / LOCK_FILE
+        self._fd: int | None = None
+
+    def __enter__(self) -> FolderLock:
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.read(fd, 32).decode(errors="replace").strip() or "another process"
+            os.close(fd)
+            raise ResultsFolderError(
+                f"{self.path.parent} is in use by another run (pid {holder}); wait for it or"
+                " use another --out"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.write(fd, str(os.getpid()).encode())
+        self._fd = fd
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._fd is not None:
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+            os.close(self._fd)
+            self._fd = None
+
+
+def _exit_with_parent(parent: int) -> None:
+    """Worker initializer: end this process once ``parent`` (the process that started it)
+    is gone, so a killed benchmark leaves no workers behind."""
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            threading.Event().wait(PARENT_POLL)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+def process_pool(workers: int, **kwargs) -> ProcessPoolExecutor:
+    """A pool of fresh (spawned) worker processes that end with this one."""
+    return ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=get_context("spawn"),
+        initializer=_exit_with_parent,
+        initargs=(os.getpid(),),
+        **kwargs,
+    )
 
 
 def append_row(directory: Path, row: dict) -> None:
@@ -165,7 +254,7 @@ def _local(pending: list[Configuration], workers: int) -> Iterator[dict]:
     chunk = workers * EPISODES_PER_WORKER
     for first in range(0, len(pending), chunk):
         part = pending[first : first + chunk]
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        with process_pool(workers) as pool:
             futures = {pool.submit(run_configuration, c): c for c in part}
             for future in as_completed(futures):
                 try:
@@ -183,12 +272,21 @@ def _ray(pending: list[Configuration], workers: int, address: str | None) -> Ite
         ) from error
     started = not ray.is_initialized()
     if started:
+        if address is None:
+            _ray_on_loopback()
         ray.init(
             address=address,
             num_cpus=None if address else workers,
             include_dashboard=False,
             log_to_driver=False,
         )
+        node = ray.util.get_node_ip_address()
+        if address is None and node not in ("127.0.0.1", "::1"):
+            ray.shutdown()
+            raise RuntimeError(
+                f"the local Ray cluster would listen on {node}, not the loopback interface;"
+                " start Ray yourself and pass its --ray-address"
+            )
     try:
         remote = ray.remote(num_cpus=1)(run_configuration)
         refs = {remote.remote(c): c for c in pending}
@@ -202,6 +300,16 @@ def _ray(pending: list[Configuration], workers: int, address: str | None) -> Ite
     finally:
         if started:
             ray.shutdown()
+
+
+def _ray_on_loopback() -> None:
+    """Make a Ray cluster started by this process listen on the loopback interface only.
+    Ray takes its node address from the network unless clusters are "not enabled" (its
+    setting for Windows and macOS), in which case it uses, and binds, the loopback address."""
+    os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
+    import ray._private.ray_constants as constants  # read once, when Ray was imported
+
+    constants.ENABLE_RAY_CLUSTER = False
 
 
 def _calibration_conflicts(rows: list[dict], configs: list[Configuration]) -> list[str]:
@@ -243,13 +351,24 @@ def run_batch(
     progress: bool = True,
 ) -> dict:
     """Run every configuration without a finished row; return counts. Raises
-    :class:`ResultsFolderError` if ``out`` holds rows of one of these base case ids generated
-    from another seed (base case ids repeat across seeds, so those rows would pass for these
-    cases' own), or
-    rows of a calibrated method run with another calibration (a row records its
-    calibration's label)."""
+    :class:`ResultsFolderError` if another run holds ``out``, if ``out`` holds rows of one of
+    these base case ids generated from another seed (base case ids repeat across seeds, so
+    those rows would pass for these cases' own), or rows of a calibrated method run with
+    another calibration (a row records its calibration's label)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    with FolderLock(out):
+        return _run_locked(configs, out, workers, executor, ray_address, progress)
+
+
+def _run_locked(configs, out: Path, workers, executor, ray_address, progress) -> dict:
+    torn = repair_results(out)
+    if torn is not None:
+        print(
+            f"{out / RESULTS_FILE}: a torn last line ({len(torn)} characters) moved to"
+            f" {out / TORN_FILE}; its configuration runs again",
+            file=sys.stderr,
+        )
     rows = read_rows(out)
     seed_of = {c.case.case_id: c.case.seed for c in configs}
     held = {
@@ -341,3 +460,27 @@ def benchmark_cases(case_seed: int | None = None) -> list[CaseSpec]:
     if conflicts:
         raise ValueError(f"case seed {case_seed}: " + "; ".join(conflicts))
     return generate_all(case_seed)
+
+
+def check_calibrations(configs: Iterable[Configuration]) -> None:
+    """Check, before any episode runs, that the calibration of every calibrated method covers
+    the objects of every case it is run on
+    (:func:`~pss_drake.calibration.files.part_for_scene`);
+    :class:`~pss_drake.calibration.CalibrationError` saying which does not."""
+    from pss_drake.calibration import part_for_scene
+    from pss_drake.scenarios import registry
+
+    objects: dict[str, list[str]] = {}
+    loaded: dict[str, object] = {}
+    for config in configs:
+        spec = config.method
+        if not spec.calibrated:
+            continue
+        case = config.case
+        if case.case_id not in objects:
+            scene = registry.scenario(case.scenario).build_scene(case)
+            objects[case.case_id] = [o.object_id for o in scene.objects]
+        if spec.name not in loaded:
+            loaded[spec.name] = spec.occupancy.calibration_set()
+        source = spec.occupancy.calibration_name()
+        part_for_scene(loaded[spec.name], case.scenario, objects[case.case_id], source)

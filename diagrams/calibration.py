@@ -12,9 +12,8 @@ from __future__ import annotations
 
 import traceback
 from collections.abc import Iterable
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import replace
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -51,7 +50,7 @@ from pss_drake.calibration.trajectories import (
 from pss_drake.scenarios.base import placed_inventory
 from pss_drake.scenarios.registry import SCENARIOS
 
-from .batch import runs_in_process
+from .batch import FolderLock, process_pool, runs_in_process
 from .episode import Episode, add_episode, run_episode
 from .methods import METHODS, BackupCbf, MethodSpec, PredictedOccupancy, Recorded, WorldModel
 
@@ -176,11 +175,18 @@ def generate(
     """Run the trajectories of ``indices`` that ``directory`` does not hold yet, with
     ``policy`` (:data:`~pss_drake.calibration.trajectories.POLICIES`; ``pss`` with the
     ``calibration`` file), and return their metadata. Raises ``ValueError`` before running any
-    if one it holds was run with another closed loop."""
-    from tqdm import tqdm
-
+    if one it holds was run with another closed loop, and
+    :class:`~pss_drake.diagrams.batch.ResultsFolderError` if another run holds the folder."""
     calibration = None if calibration is None else str(calibration)
     indices = list(indices)
+    Path(directory).mkdir(parents=True, exist_ok=True)
+    with FolderLock(Path(directory)):
+        return _generate(directory, indices, seed0, workers, policy, calibration, progress)
+
+
+def _generate(directory, indices, seed0, workers, policy, calibration, progress) -> list[dict]:
+    from tqdm import tqdm
+
     check_closed_loop(directory, indices, TrajectorySpec(0, seed0, policy, calibration))
     pending = [i for i in indices if not trajectory_path(directory, i).exists()]
     # The trajectories of one (seed, scenario) run in one task: their cases are made once.
@@ -196,9 +202,7 @@ def generate(
         bar.close()
         return metas
     # A fresh process per group: each episode leaves ~100 MB behind (runs_in_process).
-    with ProcessPoolExecutor(
-        max_workers=max(workers, 1), mp_context=get_context("spawn"), max_tasks_per_child=1
-    ) as pool:
+    with process_pool(max(workers, 1), max_tasks_per_child=1) as pool:
         futures = {
             pool.submit(_run_and_save, str(directory), g, seed0, policy, calibration): g
             for g in groups.values()

@@ -423,6 +423,15 @@ def run_episode(
         "error": None,
         "versions": software_versions(),
     }
+    perception = episode.parts.perception
+    if perception is not None:
+        memory = perception.predictor.memory(perception.predictor.GetMyContextFromRoot(root))
+        row["predictions"] = {
+            "requested": memory.requests,
+            "accepted": memory.accepted,
+            "rejected": memory.rejected,
+            "overtime": memory.overtime,
+        }
     label = episode.parts.method.calibration_label()
     return row if label is None else {**row, "calibration": label}
 

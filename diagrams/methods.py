@@ -27,6 +27,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from pss_drake.prediction_updates import TIME_LIMIT
+
 if TYPE_CHECKING:
     from pydrake.systems.framework import LeafSystem, System
 
@@ -136,11 +138,14 @@ class PredictedOccupancy:
     - ``calibration``: :data:`SHIPPED`, a calibration file's path, a
       :class:`~pss_drake.calibration.CalibrationSet`, or None for no conformal margin.
     - ``latency``: how long after its request an answer comes into force, s.
+    - ``time_limit``: wall time the backend may take for one answer, s (a slower answer is
+      invalid and counted).
     """
 
     predictor: Any = WorldModel()
     calibration: str | Path | CalibrationSet | None = SHIPPED
     latency: float = 0.0
+    time_limit: float = TIME_LIMIT
 
     def calibration_set(self) -> CalibrationSet | None:
         """The calibration this occupancy uses (None: no margin)."""
@@ -152,8 +157,14 @@ class PredictedOccupancy:
             return shipped_calibration()
         return calibration_file(self.calibration)
 
+    def calibration_name(self) -> str:
+        """How messages name the calibration: the file, ``shipped`` or ``in memory``."""
+        if self.calibration is None or isinstance(self.calibration, str | Path):
+            return str(self.calibration)
+        return "in memory"
+
     def add(self, builder, parts: EpisodeParts) -> System:
-        from pss_drake.calibration import workspace
+        from pss_drake.calibration import part_for_scene, workspace
         from pss_drake.scenarios.base import placed_inventory
 
         from .perception import PssPerception
@@ -161,7 +172,8 @@ class PredictedOccupancy:
         calibration = self.calibration_set()
         part: Calibration | None = None
         if calibration is not None:
-            part = calibration.part(parts.case.scenario)
+            ids = [o.object_id for o in parts.scene.objects]
+            part = part_for_scene(calibration, parts.case.scenario, ids, self.calibration_name())
         model = parts.station.world.model
         perception = builder.AddNamedSystem(
             "pss_perception",
@@ -178,6 +190,7 @@ class PredictedOccupancy:
                 filter_config=parts.filter_config,
                 latency=self.latency,
                 privileged_tracks=self.predictor.privileged,
+                time_limit=self.time_limit,
             ),
         )
         builder.Connect(parts.station.GetOutputPort("state"), perception.GetInputPort("state"))

@@ -18,6 +18,7 @@ from pydrake.systems.framework import Diagram, DiagramBuilder
 
 from pss_drake.calibration import Calibration, Region
 from pss_drake.cbf import FilterConfig
+from pss_drake.prediction_updates import TIME_LIMIT
 from pss_drake.predictors.base import Predictor
 from pss_drake.scenarios.base import SceneObject
 from pss_drake.systems.conformal import ConformalOccupancy
@@ -59,6 +60,8 @@ class PssPerception(Diagram):
         latency: how long after its request an answer comes into force, s.
         privileged_tracks: replace the camera and tracker by exact simulator tracks (the
             oracle upper bound only).
+        time_limit: wall time the backend may take for one answer, s; a slower answer is
+            invalid and counted (:class:`~pss_drake.systems.predictor.EventPredictor`).
     """
 
     def __init__(
@@ -73,6 +76,7 @@ class PssPerception(Diagram):
         filter_config: FilterConfig | None = None,
         latency: float = 0.0,
         privileged_tracks: bool = False,
+        time_limit: float = TIME_LIMIT,
     ) -> None:
         super().__init__()
         builder = DiagramBuilder()
@@ -101,6 +105,7 @@ class PssPerception(Diagram):
                 calibration=calibration,
                 filter_config=filter_config,
                 region=region,
+                time_limit=time_limit,
             ),
         )
         self.occupancy = builder.AddNamedSystem(

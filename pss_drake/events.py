@@ -278,7 +278,8 @@ def parse_prediction(
     source: str,
     required_ids: Sequence[str] | None = None,
 ) -> EventPrediction:
-    """Validate every object's answer; any error makes the whole prediction invalid.
+    """Validate every object's answer; any error makes the whole prediction invalid (never
+    raises).
 
     ``required_ids`` (default: ``known_ids``) must each be answered exactly once.
     """
@@ -296,4 +297,6 @@ def parse_prediction(
             raise SchemaError(f"no answer for objects {missing}")
     except SchemaError as error:
         return EventPrediction.invalid(t_k, str(error), source)
+    except (ValueError, TypeError, OverflowError) as error:  # numbers no float can hold, …
+        return EventPrediction.invalid(t_k, f"{type(error).__name__}: {error}", source)
     return EventPrediction(float(t_k), events, valid=True, source=source)

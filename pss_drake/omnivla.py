@@ -90,7 +90,15 @@ CHECKPOINT_ENV = "PSS_DRAKE_OMNIVLA"
 """Environment variable naming the local OmniVLA checkpoint directory."""
 MANIFEST = "omnivla.json"
 """The checkpoint directory's description: ``{"variant": "edge", "weights": FILE,
-"image_size": [h, w], "step": N}``."""
+"image_size": [h, w], "step": N}``; FILE is a self-contained ONNX model in the directory."""
+WEIGHTS_SUFFIX = ".onnx"
+CODE_FORMATS = {
+    b"PK\x03\x04": "a zip archive (torch.save, torch.export .pt2)",
+    b"\x80": "a Python pickle",
+}
+"""Leading bytes of weight files whose loading can run code from the file, refused."""
+MAX_WEIGHTS_BYTES = 2 * 1024**3
+"""Largest weights file read (a self-contained ONNX model is at most 2 GB)."""
 
 
 class OmniVlaUnavailable(RuntimeError):
@@ -106,29 +114,61 @@ class WaypointModel(Protocol):
     def predict(self, rgb: np.ndarray, goal: np.ndarray, instruction: str) -> np.ndarray: ...
 
 
-class ExportedOmniVla:
-    """An OmniVLA model exported with ``torch.export`` (``.pt2``): ``forward(image, goal) ->
-    waypoints`` with ``image`` (1, 3, h, w) float in [0, 1], ``goal`` (1, 4), ``waypoints``
-    (1, 8, 4). The instruction is fixed at export (the benchmark's one); it is checked, not
-    fed."""
+class OnnxOmniVla:
+    """OmniVLA-edge exported to ONNX: ``(image, goal) -> waypoints`` with ``image``
+    (1, 3, h, w) float32 in [0, 1], ``goal`` (1, 4), ``waypoints`` (1, 8, 4), run by
+    onnxruntime on the CPU. The instruction is fixed at export (the benchmark's one); it is
+    checked, not fed."""
 
-    def __init__(self, module, image_size: tuple[int, int], name: str) -> None:
-        self.module = module
+    def __init__(self, session, image_size: tuple[int, int], name: str) -> None:
+        inputs = session.get_inputs()
+        if len(inputs) != 2:
+            raise ValueError(f"expected two inputs (image, goal), got {len(inputs)}")
+        self._session = session
+        self._image, self._goal = (i.name for i in inputs)
         self.image_size = (int(image_size[0]), int(image_size[1]))
         self.name = name
 
     def predict(self, rgb: np.ndarray, goal: np.ndarray, instruction: str) -> np.ndarray:
-        import torch
+        import cv2
 
         if instruction != INSTRUCTION:
             raise ValueError(f"this export was made for the instruction {INSTRUCTION!r}")
-        image = torch.from_numpy(np.array(rgb, dtype=np.uint8)).permute(2, 0, 1)[None].float() / 255
-        image = torch.nn.functional.interpolate(
-            image, size=self.image_size, mode="bilinear", align_corners=False
-        )
-        with torch.no_grad():
-            out = self.module(image, torch.as_tensor(goal, dtype=torch.float32)[None])
+        h, w = self.image_size
+        image = cv2.resize(np.asarray(rgb, dtype=np.uint8), (w, h), interpolation=cv2.INTER_LINEAR)
+        image = (image.astype(np.float32) / 255.0).transpose(2, 0, 1)[None]
+        feed = {self._image: image, self._goal: np.asarray(goal, dtype=np.float32)[None]}
+        (out,) = self._session.run(None, feed)
         return np.asarray(out, dtype=float).reshape(N_WAYPOINTS, 4)
+
+
+def _weights_path(directory: Path, name) -> Path:
+    """The manifest's weights file, which must lie inside the checkpoint directory (links
+    resolved) and be an ONNX model; :class:`OmniVlaUnavailable` saying why not."""
+    if not isinstance(name, str) or not name:
+        raise OmniVlaUnavailable(f"{directory / MANIFEST}: weights must be a file name")
+    root = directory.resolve()
+    weights = (directory / name).resolve()
+    if not weights.is_relative_to(root):
+        raise OmniVlaUnavailable(
+            f"{directory / MANIFEST}: weights {name!r} lie outside the checkpoint directory;"
+            " every file of a checkpoint must be inside it"
+        )
+    if not weights.is_file():
+        raise OmniVlaUnavailable(f"{directory}: weights {name} missing")
+    with open(weights, "rb") as f:
+        head = f.read(4)
+    kind = next((what for magic, what in CODE_FORMATS.items() if head.startswith(magic)), None)
+    if kind is not None or weights.suffix != WEIGHTS_SUFFIX:
+        found = kind or f"a {weights.suffix or 'suffix-less'} file"
+        raise OmniVlaUnavailable(
+            f"{weights}: {found}; OmniVLA weights are read only from a self-contained ONNX"
+            " model (.onnx), which runs no code when loaded. torch.save and torch.export"
+            " files can run code from the file: export the model with torch.onnx.export"
+        )
+    if weights.stat().st_size > MAX_WEIGHTS_BYTES:
+        raise OmniVlaUnavailable(f"{weights}: larger than {MAX_WEIGHTS_BYTES} bytes")
+    return weights
 
 
 def load_omnivla(path: str | Path | None = None) -> WaypointModel:
@@ -136,9 +176,11 @@ def load_omnivla(path: str | Path | None = None) -> WaypointModel:
     ``$PSS_DRAKE_OMNIVLA``), offline. Raises :class:`OmniVlaUnavailable` saying why when
     there is none or it cannot run here.
 
-    Supported: ``variant: "edge"`` exported with ``torch.export`` (:class:`ExportedOmniVla`).
-    ``variant: "original"`` (OpenVLA-based, ~7.5 B parameters, a forked transformers and
-    ~15 GB of GPU memory) is refused on this code path.
+    Supported: ``variant: "edge"`` exported to a self-contained ONNX model
+    (:class:`OnnxOmniVla`), read from its bytes, so it cannot reach files outside the
+    directory; pickle-based and ``torch.export`` files are refused (loading them can run
+    code). ``variant: "original"`` (OpenVLA-based, ~7.5 B parameters, a forked transformers
+    and ~15 GB of GPU memory) is refused on this code path.
     """
     import os
 
@@ -146,7 +188,7 @@ def load_omnivla(path: str | Path | None = None) -> WaypointModel:
     if not where:
         raise OmniVlaUnavailable(
             f"no OmniVLA checkpoint: pass a directory or set {CHECKPOINT_ENV}=DIR (a directory "
-            f"with {MANIFEST} and the exported weights)"
+            f"with {MANIFEST} and the model exported to ONNX)"
         )
     directory = Path(where)
     manifest = directory / MANIFEST
@@ -155,27 +197,32 @@ def load_omnivla(path: str | Path | None = None) -> WaypointModel:
     try:
         info = json.loads(manifest.read_text())
         variant = info["variant"]
-        weights = directory / info["weights"]
-        image_size = tuple(info.get("image_size", (96, 96)))
-    except (json.JSONDecodeError, KeyError, TypeError) as error:
+        weights_name = info["weights"]
+        image_size = tuple(int(v) for v in info.get("image_size", (96, 96)))
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError) as error:
         raise OmniVlaUnavailable(f"{manifest}: malformed ({error})") from None
     if variant == "original":
         raise OmniVlaUnavailable(
             "OmniVLA-original (OpenVLA, ~7.5 B parameters) needs its forked transformers and "
-            "a ~15 GB GPU; this build runs OmniVLA-edge exported with torch.export"
+            "a ~15 GB GPU; this build runs OmniVLA-edge exported to ONNX"
         )
     if variant != "edge":
         raise OmniVlaUnavailable(f"{manifest}: unknown variant {variant!r} (edge, original)")
-    if not weights.is_file():
-        raise OmniVlaUnavailable(f"{directory}: weights {weights.name} missing")
+    if len(image_size) != 2 or min(image_size) < 1:
+        raise OmniVlaUnavailable(f"{manifest}: image_size must be [h, w], got {image_size}")
+    weights = _weights_path(directory, weights_name)
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    options.inter_op_num_threads = 1
     try:
-        import torch
-    except ImportError as error:
-        raise OmniVlaUnavailable(f"OmniVLA needs torch (the vlm extra): {error}") from None
-    try:
-        module = torch.export.load(str(weights)).module()
+        session = ort.InferenceSession(
+            weights.read_bytes(), options, providers=["CPUExecutionProvider"]
+        )
+        model = OnnxOmniVla(session, image_size, "")
     except Exception as error:  # noqa: BLE001 - any load failure means unavailable
         raise OmniVlaUnavailable(f"{weights}: cannot be loaded ({error})") from None
     step = info.get("step")
-    name = f"omnivla-edge{'' if step is None else f'@{step}'}"
-    return ExportedOmniVla(module, image_size, name)
+    model.name = f"omnivla-edge{'' if step is None else f'@{step}'}"
+    return model

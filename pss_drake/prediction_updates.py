@@ -30,6 +30,9 @@ import numpy as np
 from pss_drake.events import DISPLACEMENT, DISPLACEMENT_DT, RELEASE_WINDOW, EventPrediction, Tracks
 
 UNRECOVERABLE = "the current state is not recoverable under this prediction"
+TIME_LIMIT = 30.0
+"""Wall time a backend may take for one answer by default, s: the world model's p99 is well
+under 1 s on 2 cores, a 9B VLM's two query steps a few seconds on a GPU."""
 RECOVERABLE_TOLERANCE = 1e-9
 """Margins above ``-tolerance`` count as non-negative, m."""
 
@@ -49,7 +52,8 @@ class PredictorMemory:
     ``active``: the prediction the filter uses, and ``active_tracks`` the tracks it was made
     from (the tracker's at its ``t_k``); ``pending``: an answer waiting out the latency,
     active from ``pending_at``, with its ``pending_tracks``; ``frames``: recent
-    ``(time, rgb)`` frames, oldest first; counters of requests, acceptances and rejections;
+    ``(time, rgb)`` frames, oldest first; counters of requests, acceptances, rejections and
+    answers that came over the backend's time limit (``overtime``, each also invalid);
     ``last_reason``: why the last answer was rejected (empty if accepted).
 
     The occupancy is drawn from ``active`` with ``active_tracks``, as the calibration scores
@@ -68,6 +72,7 @@ class PredictorMemory:
     requests: int = 0
     accepted: int = 0
     rejected: int = 0
+    overtime: int = 0
     last_reason: str = ""
 
     def __deepcopy__(self, memo) -> PredictorMemory:

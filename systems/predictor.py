@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Sequence
 from dataclasses import replace
 
@@ -18,6 +19,7 @@ from pss_drake.events import EventPrediction, Tracks
 from pss_drake.motion import MotionConfig
 from pss_drake.prediction_updates import (
     RECOVERABLE_TOLERANCE,
+    TIME_LIMIT,
     AcceptanceConfig,
     PredictorMemory,
     apply_answer,
@@ -28,6 +30,7 @@ from pss_drake.scenarios.base import SceneObject
 
 FRAME_PERIOD = 0.05
 """The system's tick: it collects camera frames at the camera's 20 Hz, s."""
+
 TIME_TOLERANCE = 1e-6
 """Slack when matching tick times to request times, s."""
 
@@ -41,8 +44,11 @@ class EventPredictor(LeafSystem):
     that much later, keeping its observation time ``t_k``. Acceptance follows the paper
     (:mod:`pss_drake.prediction_updates`): a valid, fresh answer for every object under which
     the current state is recoverable; otherwise the previous one stays while it covers the
-    present; with none, the output is an invalid prediction and the robot brakes. All of this
-    is abstract state (:class:`~pss_drake.prediction_updates.PredictorMemory`).
+    present; with none, the output is an invalid prediction and the robot brakes. An answer
+    that took the backend longer than ``time_limit`` (wall time) is invalid and counted
+    (``overtime``): a backend must be fast enough to be used, and a slow answer is never
+    mistaken for a good one. All of this is abstract state
+    (:class:`~pss_drake.prediction_updates.PredictorMemory`).
 
     .. pydrake_system::
 
@@ -83,11 +89,15 @@ class EventPredictor(LeafSystem):
         filter_config: FilterConfig | None = None,
         acceptance: AcceptanceConfig | None = None,
         region: Region | None = None,
+        time_limit: float = TIME_LIMIT,
     ) -> None:
         super().__init__()
         for name, value in (("period", period), ("latency", latency)):
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"EventPredictor: {name} must be finite and >= 0, got {value}")
+        if not (math.isfinite(time_limit) and time_limit > 0):
+            raise ValueError(f"EventPredictor: time_limit must be finite and > 0, got {time_limit}")
+        self._time_limit = float(time_limit)
         self._predictor = predictor
         self._scenario = scenario
         self._inventory = tuple(inventory)
@@ -182,8 +192,18 @@ class EventPredictor(LeafSystem):
                 tracks=tracks,
                 inventory=self._inventory,
             )
+            started = time.perf_counter()
             answer = self._predictor.predict(request)
+            took = time.perf_counter() - started
             memory = replace(memory, requests=memory.requests + 1)
+            if took > self._time_limit:
+                answer = EventPrediction.invalid(
+                    t,
+                    f"the {self._predictor.name} backend took {took:.1f} s, over its"
+                    f" {self._time_limit:g} s limit",
+                    answer.source,
+                )
+                memory = replace(memory, overtime=memory.overtime + 1)
             if self._latency > 0:
                 memory = replace(
                     memory, pending=answer, pending_tracks=tracks, pending_at=t + self._latency

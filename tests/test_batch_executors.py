@@ -1,6 +1,8 @@
 """The local process pool and a local Ray instance give the same rows (seeded episodes)."""
 
 import dataclasses
+import shutil
+import subprocess
 
 import pytest
 import ray  # noqa: F401 - the ray extra is installed by make test
@@ -49,3 +51,21 @@ def test_only_short_single_worker_runs_stay_in_this_process():
     assert not runs_in_process(1, EPISODES_PER_WORKER + 1)
     assert not runs_in_process(2, 1)
     assert runs_in_process(1, 20, limit=20) and not runs_in_process(1, 21, limit=20)
+
+
+def test_a_local_ray_cluster_listens_on_the_loopback_interface_only():
+    from pss_drake.diagrams.batch import _ray_on_loopback
+
+    _ray_on_loopback()
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    try:
+        assert ray.util.get_node_ip_address() == "127.0.0.1"
+        if shutil.which("ss"):  # the sockets themselves, where iproute2 can list them
+            listening = subprocess.run(["ss", "-ltnpH"], capture_output=True, text=True).stdout
+            ray_lines = [line for line in listening.splitlines() if "gcs_server" in line]
+            assert ray_lines, "the GCS server listens"
+            for line in ray_lines:
+                address = line.split()[3]
+                assert address.startswith(("127.0.0.1:", "[::ffff:127.0.0.1]:")), line
+    finally:
+        ray.shutdown()

@@ -82,3 +82,16 @@ def test_bench_startup_prints_its_figures(capsys):
     assert figures["ratio_median"] == pytest.approx(
         figures["help_median_s"] / figures["import_numpy_median_s"]
     )
+
+
+def test_a_broken_cases_file_is_a_one_line_refusal(monkeypatch, capsys):
+    from pss_drake.scenarios import registry
+    from pss_drake.scenarios.base import CaseError
+
+    def broken():
+        raise CaseError("pss_drake.models/cases.json: not valid JSON (Expecting value)")
+
+    monkeypatch.setattr(registry, "load_cases", broken)
+    assert main(["cases"]) == 2
+    err = capsys.readouterr().err
+    assert "cases.json: not valid JSON" in err and len(err.strip().splitlines()) == 1

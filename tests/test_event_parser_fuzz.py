@@ -394,3 +394,32 @@ def test_displacement_hypotheses_are_checked_like_displacements():
     for raw, match in bad:
         with pytest.raises(SchemaError, match=match):
             parse_object_event(raw, known_ids=ROUTE_IDS)
+
+
+# --- no answer escapes the parser, whatever its size ------------------------------------------
+
+pathological_text = st.builds(
+    lambda head, fill, n, tail: head + fill * n + tail,
+    st.sampled_from(["", "```", "```json", "```json\n{", "<think>", '{"id": ', "["]),
+    st.sampled_from([" ", "\n", " \n\t", "{", "[", "9", "`", "0."]),
+    st.integers(0, 80_000),
+    st.sampled_from(["", "```", "}", "]", "x"]),
+)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.one_of(pathological_text, st.text(max_size=3000)))
+def test_any_text_is_a_prediction_never_an_exception(text):
+    for request in (CEILING, ROUTE):
+        prediction = parse_answer(request, text, source="vlm")
+        assert prediction.t_k == request.t_k and prediction.source == "vlm"
+        assert prediction.valid or prediction.reason
+
+
+def test_the_fuzz_bench_finds_no_escaped_exception_and_no_mismatch():
+    from pss_drake.diagrams.bench_parser import fuzz
+
+    result = fuzz(3000, seed=1)
+    assert result["escaped_exceptions"] == 0
+    assert result["validity_mismatches"] == 0
+    assert 0 < result["accepted"] < result["answers"]

@@ -29,11 +29,19 @@ class TinyOmniVla(torch.nn.Module):
 
 
 def _checkpoint(directory, variant="edge"):
+    """A checkpoint folder as a user makes one: the model exported to ONNX, and a manifest."""
     directory.mkdir(parents=True, exist_ok=True)
     example = (torch.zeros(1, 3, 48, 64), torch.zeros(1, 4))
-    torch.export.save(torch.export.export(TinyOmniVla(), example), str(directory / "tiny.pt2"))
+    torch.onnx.export(
+        TinyOmniVla(),
+        example,
+        str(directory / "tiny.onnx"),
+        input_names=["image", "goal"],
+        output_names=["waypoints"],
+        dynamo=False,
+    )
     (directory / "omnivla.json").write_text(
-        json.dumps({"variant": variant, "weights": "tiny.pt2", "image_size": [48, 64], "step": 7})
+        json.dumps({"variant": variant, "weights": "tiny.onnx", "image_size": [48, 64], "step": 7})
     )
     return directory
 
@@ -47,7 +55,7 @@ def test_unavailable_checkpoints_say_why(tmp_path, monkeypatch):
     with pytest.raises(OmniVlaUnavailable, match="OmniVLA-original"):
         load_omnivla(_checkpoint(tmp_path / "orig", variant="original"))
     broken = _checkpoint(tmp_path / "broken")
-    (broken / "tiny.pt2").write_bytes(b"not a model")
+    (broken / "tiny.onnx").write_bytes(b"not a model")
     with pytest.raises(OmniVlaUnavailable, match="cannot be loaded"):
         load_omnivla(broken)
 

@@ -27,11 +27,12 @@ def wheel(tmp_path_factory) -> Path:
 
 
 def _modules(wheel: Path) -> list[str]:
+    """Every module of the wheel but ``__main__`` ones (importing those runs the program)."""
     names = zipfile.ZipFile(wheel).namelist()
     return sorted(
         n.removesuffix(".py").removesuffix("/__init__").replace("/", ".")
         for n in names
-        if n.endswith(".py")
+        if n.endswith(".py") and not n.endswith("__main__.py")
     )
 
 

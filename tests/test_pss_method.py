@@ -104,7 +104,7 @@ def test_pss_needs_a_calibration_of_the_case_scenario():
         delta=0.05,
         n_train={"ceiling": 1},
     )
-    with pytest.raises(CalibrationError, match="no calibrated part 'stack'"):
+    with pytest.raises(CalibrationError, match="no part for scenario 'stack'"):
         build_episode(case_by_id("stack_00"), METHODS["pss"].with_calibration(ceiling_only))
 
 

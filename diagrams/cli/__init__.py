@@ -25,7 +25,10 @@ COMMANDS = {
     "summarize": ("summarize", "safe rates with intervals, table and chart of a results folder"),
     "calibrate": ("calibrate", "conformal calibration from fresh-seed trajectories, and coverage"),
     "plot": ("plot", "plot an episode trace written by `episode --trace`"),
-    "bench": ("bench", "benchmarks that print figures (locomotion, filter, startup)"),
+    "bench": (
+        "bench",
+        "benchmarks that print figures (locomotion, filter, startup, parser, resume)",
+    ),
 }
 """Subcommands: their module in this package and one line of help."""
 USAGE_ERROR = 2
@@ -158,10 +161,11 @@ def main(argv: list[str] | None = None) -> int:
     module = importlib.import_module(f"{__name__}.{args._module}")
     from pss_drake.assets import AssetError
     from pss_drake.calibration import CalibrationError
+    from pss_drake.scenarios.base import CaseError
 
     try:
         return int(module.main(args) or 0)
-    except (CliError, AssetError, CalibrationError) as error:
+    except (CliError, AssetError, CalibrationError, CaseError) as error:
         print(f"pss-drake {args.command}: error: {error}", file=sys.stderr)
         return USAGE_ERROR
     except KeyboardInterrupt:

@@ -1,9 +1,10 @@
-"""``pss-drake bench locomotion|filter|startup``: benchmarks that print figures (medians,
-ratios)."""
+"""``pss-drake bench locomotion|filter|startup|parser|resume``: benchmarks that print figures
+(medians, ratios, counts)."""
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import numpy as np
 
@@ -42,10 +43,72 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     start.add_argument("--repeat", type=positive_int, default=20, help="timed runs of each")
     add_json(start)
+    parse = sub.add_parser(
+        "parser",
+        help="the model-answer parser: time on pathological answers, and a fuzz run",
+        description="the model-answer parser: time on pathological answers, and a fuzz run",
+    )
+    parse.add_argument("--answers", type=positive_int, default=20_000, help="fuzzed answers")
+    parse.add_argument("--seed", type=non_negative_int, default=0)
+    add_json(parse)
+    resume = sub.add_parser(
+        "resume",
+        help="kill-and-resume cycles of a small benchmark: rows lost, workers left",
+        description="kill-and-resume cycles of a small benchmark: rows lost, workers left",
+    )
+    resume.add_argument("--cycles", type=positive_int, default=20)
+    resume.add_argument("--seed", type=non_negative_int, default=0)
+    resume.add_argument("--out", type=Path, required=True, help="a fresh results folder")
+    add_json(resume)
 
 
 def main(args: argparse.Namespace) -> int:
-    return {"locomotion": _locomotion, "filter": _filter, "startup": _startup}[args.bench](args)
+    benches = {
+        "locomotion": _locomotion,
+        "filter": _filter,
+        "startup": _startup,
+        "parser": _parser,
+        "resume": _resume,
+    }
+    return benches[args.bench](args)
+
+
+def _parser(args: argparse.Namespace) -> int:
+    from pss_drake.diagrams.bench_parser import SIZES, fuzz, pathological, time_pathological
+
+    times = time_pathological()
+    result = fuzz(args.answers, args.seed)
+    lines = ["parse time of pathological answers (median ms):"]
+    for name in pathological(SIZES[0]):
+        cells = ", ".join(f"{size}: {times[f'{name}_{size}_ms']:.3f}" for size in SIZES)
+        lines.append(f"  {name:28s} {cells}")
+    lines.append(
+        f"fuzz: {result['answers']} answers, {result['escaped_exceptions']} escaped exceptions,"
+        f" {result['validity_mismatches']} validity mismatches, {result['accepted']} accepted,"
+        f" slowest {result['slowest_ms']:.1f} ms"
+    )
+    emit(args, {"pathological_ms": times, "fuzz": result}, "\n".join(lines))
+    return 0 if result["escaped_exceptions"] == 0 and result["validity_mismatches"] == 0 else 1
+
+
+def _resume(args: argparse.Namespace) -> int:
+    from pss_drake.diagrams.bench_resume import cycles
+
+    if args.out.exists() and any(args.out.iterdir()):
+        raise CliError(f"{args.out} is not empty; the cycles need a fresh results folder")
+    result = cycles(args.out, args.cycles, args.seed)
+    text = (
+        f"{result['cycles']} cycles ({result['killed']} killed): {result['rows_lost']} rows lost,"
+        f" {result['torn_tails_after_kills']} torn tails after kills,"
+        f" {result['torn_lines_repaired']} torn lines repaired,"
+        f" {result['unreadable_lines_left']} unreadable lines left,"
+        f" {result['orphaned_workers']} orphaned workers;"
+        f" {result['configurations_done']}/{result['configurations']} configurations done"
+    )
+    emit(args, result, text)
+    ok = result["rows_lost"] == 0 and result["orphaned_workers"] == 0
+    ok = ok and result["configurations_done"] == result["configurations"]
+    return 0 if ok else 1
 
 
 def _startup(args: argparse.Namespace) -> int:

@@ -65,6 +65,7 @@ def main(args: argparse.Namespace) -> int:
     from pss_drake.diagrams.batch import (
         ResultsFolderError,
         benchmark_cases,
+        check_calibrations,
         configurations,
         run_batch,
     )
@@ -90,6 +91,7 @@ def main(args: argparse.Namespace) -> int:
         calibration_file(args.calibration)  # a bad file stops here, not in every episode
     writable_folder(args.out)
     configs = configurations(cases, specs, poses=args.poses, calibration=args.calibration)
+    check_calibrations(configs)  # a calibration that does not fit a scene stops the run here
     start = time.perf_counter()
     try:
         counts = run_batch(

@@ -24,6 +24,7 @@ from pss_drake.calibration.files import (
     calibration_file,
     calibration_label,
     load_calibration,
+    part_for_scene,
     save_calibration,
     shipped_calibration,
 )
@@ -53,6 +54,7 @@ __all__ = [
     "calibration_label",
     "event_class",
     "load_calibration",
+    "part_for_scene",
     "predicted_occupancy",
     "q_hat",
     "save_calibration",

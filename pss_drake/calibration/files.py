@@ -15,7 +15,7 @@ import hashlib
 import json
 import math
 import platform
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -33,6 +33,8 @@ from pss_drake.calibration.conformal import (
     sigma_table,
 )
 from pss_drake.calibration.index_set import (
+    CLASS_SEPARATOR,
+    EVENT_CLASSES,
     CalibrationError,
     IndexSet,
     class_key,
@@ -205,6 +207,43 @@ class CalibrationSet:
         return self._parts[name]
 
 
+def part_for_scene(
+    calibration: CalibrationSet, scenario: str, object_ids: Sequence[str], source: str = ""
+) -> Calibration:
+    """The part of ``calibration`` for an episode of ``scenario`` with objects ``object_ids``,
+    after checking that it can give every one of them a radius: the scenario has a part, its
+    rows are object-and-class rows of the event classes this code files answers by, and every
+    object has a row in every class. :class:`CalibrationError` saying what does not match
+    (without the check an uncalibrated object is the whole plane at every step, and the robot
+    stands still for the whole episode)."""
+    where = f"calibration {source}: " if source else "calibration: "
+    if scenario not in calibration.parts:
+        calibrated = ", ".join(calibration.parts)
+        raise CalibrationError(
+            f"{where}no part for scenario {scenario!r} (it calibrates {calibrated})"
+        )
+    part = calibration.part(scenario)
+    keys = part.index_set.object_ids
+    if not part.index_set.class_split:
+        raise CalibrationError(f"{where}part {scenario!r} has no event-class rows")
+    classes = {key.split(CLASS_SEPARATOR, 1)[1] for key in keys}
+    unknown = sorted(classes - set(EVENT_CLASSES))
+    if unknown:
+        raise CalibrationError(
+            f"{where}part {scenario!r} has rows of event classes {unknown} this code does not"
+            f" file answers by ({', '.join(EVENT_CLASSES)}); recalibrate with this version"
+        )
+    have = set(keys)
+    missing = [o for o in object_ids if any(class_key(o, c) not in have for c in EVENT_CLASSES)]
+    if missing:
+        calibrated = sorted({key.split(CLASS_SEPARATOR, 1)[0] for key in keys})
+        raise CalibrationError(
+            f"{where}part {scenario!r} has no sigma rows for objects {missing} of this scene"
+            f" (it calibrates {calibrated}); calibrate for this scene's objects"
+        )
+    return part
+
+
 def calibrate_set(
     train_errors: Mapping[str, np.ndarray],
     cal_errors: Mapping[str, np.ndarray],
@@ -332,6 +371,11 @@ def calibration_from_dict(raw: Any, source: str = "calibration") -> CalibrationS
     missing = [k for k in required if k not in raw]
     if missing:
         raise CalibrationError(f"{source}: missing fields {missing}; {redo}")
+    for name in ("settings", "created"):
+        if not isinstance(raw[name], Mapping):
+            raise CalibrationError(
+                f"{source}: {name} must be an object, got {type(raw[name]).__name__}; {redo}"
+            )
     if raw["quantile"] != JOINT:
         raise CalibrationError(
             f"{source}: quantile {raw['quantile']!r}; this code reads joint calibrations"

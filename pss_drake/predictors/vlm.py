@@ -6,14 +6,15 @@ model's answer into an :class:`~pss_drake.events.EventPrediction` through
 :func:`parse_answer`. Code shipped inside a checkpoint (an ``auto_map`` entry) is refused
 unless the caller opts in with ``trust_remote_code=True``.
 
-JSON extraction (:func:`extract_json`) is strict; an answer is accepted only if it is
+JSON extraction (:func:`extract_json`) is strict, linear in the answer's length and bounded
+(:data:`MAX_ANSWER_CHARS`); an answer is accepted only if it is
 
 * exactly one JSON value, either bare or as the only content of one code fence
   (```` ```json ```` or ```` ``` ````), with nothing but whitespace around it;
 * optionally preceded by an *empty* ``<think></think>`` block (what a Qwen chat template
   with thinking disabled leaves); a block with content is rejected;
-* free of duplicate keys in any object, of ``NaN`` / ``Infinity`` literals and of numbers
-  that overflow to infinity.
+* free of duplicate keys in any object, of ``NaN`` / ``Infinity`` literals, of numbers that
+  overflow to infinity and of integers longer than :data:`MAX_INT_DIGITS` digits.
 
 Prose around the JSON, a second JSON value, trailing text, an unterminated fence: rejected.
 The decoded value then goes through :func:`pss_drake.events.parse_prediction`. Any failure,
@@ -28,7 +29,6 @@ from __future__ import annotations
 import importlib.util
 import json
 import math
-import re
 import time
 import warnings
 from collections.abc import Sequence
@@ -63,9 +63,19 @@ REMOTE_CODE_FILES = (
     "tokenizer_config.json",
 )
 """Checkpoint files whose ``auto_map`` makes transformers import code from the checkpoint."""
+SAFE_WEIGHTS = "*.safetensors"
+"""The only weights format loaded (``use_safetensors=True``): tensors, no code. A checkpoint
+with only pickle-based weights (``*.bin``, ``*.pt``, ``*.pth``, ``*.ckpt``) is refused, since
+unpickling can run code from the file."""
+PICKLED_WEIGHTS = ("*.bin", "*.pt", "*.pth", "*.ckpt", "*.pkl")
 
-_FENCE = re.compile(r"```(?i:json)?\s*(?P<body>.*?)\s*```", re.DOTALL)
-_EMPTY_THINK = re.compile(r"<think>\s*</think>")
+MAX_ANSWER_CHARS = 65_536
+"""Longest model answer read, characters (the longest valid answer, six objects with their
+hypotheses, is under 20,000); a longer one is invalid without being parsed."""
+MAX_INT_DIGITS = 18
+"""Longest integer literal read, digits (the schema's numbers are seconds and metres)."""
+FENCE = "```"
+THINK_OPEN, THINK_CLOSE = "<think>", "</think>"
 
 
 class CheckpointError(ValueError):
@@ -91,11 +101,34 @@ def _finite_float(text: str) -> float:
     return value
 
 
+def _short_int(text: str) -> int:
+    if len(text.lstrip("-")) > MAX_INT_DIGITS:
+        raise SchemaError(f"integer {text[:20]}… has more than {MAX_INT_DIGITS} digits")
+    return int(text)
+
+
 _DECODER = json.JSONDecoder(
     object_pairs_hook=_reject_duplicates,
     parse_constant=_reject_constant,
     parse_float=_finite_float,
+    parse_int=_short_int,
 )
+
+
+def _unfence(body: str) -> str:
+    """The content of an answer that is one code fence (``body`` starts with one): what lies
+    between the opening fence (and its ``json`` tag) and a closing fence that ends the answer;
+    SchemaError for an unterminated fence. A linear scan: no regular expression backtracks
+    over the answer's whitespace."""
+    if len(body) < 2 * len(FENCE) or not body.endswith(FENCE):
+        raise SchemaError(
+            "the answer must be one JSON value, bare or as the only content of one"
+            " ```json fence; found text after the fence or an unterminated fence"
+        )
+    inner = body[len(FENCE) : -len(FENCE)]
+    if inner[:4].lower() == "json":
+        inner = inner[4:]
+    return inner.strip()
 
 
 def extract_json(text: str) -> Any:
@@ -103,27 +136,27 @@ def extract_json(text: str) -> Any:
 
     Raises SchemaError saying what was wrong.
     """
+    if not isinstance(text, str):
+        raise SchemaError(f"the answer must be text, got {type(text).__name__}")
+    if len(text) > MAX_ANSWER_CHARS:
+        raise SchemaError(f"the answer has {len(text)} characters, more than {MAX_ANSWER_CHARS}")
     body = text.strip()
-    think = _EMPTY_THINK.match(body)
-    if think:
-        body = body[think.end() :].strip()
+    if body.startswith(THINK_OPEN):
+        rest = body[len(THINK_OPEN) :].lstrip()
+        if not rest.startswith(THINK_CLOSE):
+            raise SchemaError("the answer contains a thinking block (thinking must be disabled)")
+        body = rest[len(THINK_CLOSE) :].strip()
     if not body:
         raise SchemaError("the answer is empty")
-    if body.startswith("<think>"):
+    if body.startswith(THINK_OPEN):
         raise SchemaError("the answer contains a thinking block (thinking must be disabled)")
-    if body.startswith("```"):
-        fence = _FENCE.fullmatch(body)
-        if fence is None:
-            raise SchemaError(
-                "the answer must be one JSON value, bare or as the only content of one"
-                " ```json fence; found text after the fence or an unterminated fence"
-            )
-        body = fence.group("body").strip()
+    if body.startswith(FENCE):
+        body = _unfence(body)
     try:
         value, end = _DECODER.raw_decode(body)
     except json.JSONDecodeError as error:
         raise SchemaError(f"the answer is not JSON: {error}") from error
-    except (ValueError, RecursionError) as error:  # int digit limit, nesting depth
+    except (ValueError, OverflowError, RecursionError) as error:  # digits, nesting depth
         raise SchemaError(f"the answer is not usable JSON: {error}") from error
     rest = body[end:].strip()
     if rest:
@@ -139,16 +172,19 @@ def parse_answer(request: PredictionRequest, text: str, *, source: str) -> Event
         value = extract_json(text)
         events = answer_events(request, value)
         known, required = answer_ids(request)
-    except (SchemaError, ValueError) as error:
+        return parse_prediction(
+            events, t_k=request.t_k, known_ids=known, source=source, required_ids=required
+        )
+    except SchemaError as error:
         return EventPrediction.invalid(request.t_k, str(error), source)
-    return parse_prediction(
-        events, t_k=request.t_k, known_ids=known, source=source, required_ids=required
-    )
+    except (ValueError, OverflowError, TypeError, RecursionError) as error:
+        return EventPrediction.invalid(request.t_k, f"{type(error).__name__}: {error}", source)
 
 
 def check_checkpoint(path: Path, *, trust_remote_code: bool = False) -> None:
     """Raise FileNotFoundError or CheckpointError unless ``path`` is a local checkpoint
-    directory that can be loaded without running its own code (or the caller opted in)."""
+    directory that can be loaded without running its own code (or the caller opted in) and
+    whose weights are safetensors."""
     if not path.exists():
         raise FileNotFoundError(
             f"VLM checkpoint {path} does not exist; {CHECKPOINT_HINT.format(path=path)}"
@@ -157,6 +193,14 @@ def check_checkpoint(path: Path, *, trust_remote_code: bool = False) -> None:
         raise FileNotFoundError(
             f"VLM checkpoint {path} is not a checkpoint directory (no config.json); pass the"
             " directory that holds config.json, the weights and the processor files"
+        )
+    if not any(path.glob(SAFE_WEIGHTS)):
+        pickled = sorted(p.name for pattern in PICKLED_WEIGHTS for p in path.glob(pattern))
+        found = f" (found {', '.join(pickled)}: pickle-based)" if pickled else ""
+        raise CheckpointError(
+            f"VLM checkpoint {path} has no safetensors weights{found}; only safetensors are"
+            " loaded, since unpickling a .bin or .pt file can run code from it. Convert the"
+            " weights with transformers' save_pretrained(safe_serialization=True)"
         )
     if trust_remote_code:
         return
@@ -186,7 +230,9 @@ class VlmPredictor:
     raises); a load failure then makes every prediction invalid with its reason.
     ``device``: where the model runs (a torch device; it is loaded, then moved there);
     ``dtype``: ``"auto"`` (the checkpoint's, bf16 for Code-as-World-VL), a torch dtype or
-    its name; ``max_new_tokens``: per model call; ``log``: where every raw response goes.
+    its name; ``max_new_tokens``: per model call; ``max_time``: wall seconds a model call may
+    generate for (None: no limit; generation then stops and the cut answer is invalid);
+    ``log``: where every raw response goes.
     """
 
     name = SOURCE
@@ -198,6 +244,7 @@ class VlmPredictor:
         device: str = "cpu",
         dtype: Any = "auto",
         max_new_tokens: int = DEFAULT_MAX_NEW_TOKENS,
+        max_time: float | None = None,
         trust_remote_code: bool = False,
         log: ResponseLog | None = None,
     ) -> None:
@@ -208,6 +255,9 @@ class VlmPredictor:
         self.device = device
         self.dtype = dtype
         self.max_new_tokens = int(max_new_tokens)
+        if max_time is not None and not (math.isfinite(max_time) and max_time > 0):
+            raise ValueError(f"max_time must be finite and positive, got {max_time}")
+        self.max_time = max_time
         self.trust_remote_code = bool(trust_remote_code)
         self.log = log
         self._model: Any = None
@@ -251,7 +301,7 @@ class VlmPredictor:
             if isinstance(dtype, str) and dtype != "auto":
                 dtype = getattr(torch, dtype)  # e.g. "bfloat16" -> torch.bfloat16
             model = AutoModelForImageTextToText.from_pretrained(
-                self.checkpoint, dtype=dtype, **options
+                self.checkpoint, dtype=dtype, use_safetensors=True, **options
             )
             model.to(self.device).eval()
         except Exception as error:
@@ -278,7 +328,10 @@ class VlmPredictor:
         inputs = processor(text=[prompt], images=list(images) or None, return_tensors="pt")
         inputs = inputs.to(model.device)
         with torch.inference_mode():
-            output = model.generate(**inputs, do_sample=False, max_new_tokens=self.max_new_tokens)
+            limit = {} if self.max_time is None else {"max_time": float(self.max_time)}
+            output = model.generate(
+                **inputs, do_sample=False, max_new_tokens=self.max_new_tokens, **limit
+            )
         new_tokens = output[:, inputs["input_ids"].shape[1] :]
         return processor.batch_decode(new_tokens, skip_special_tokens=True)[0]
 

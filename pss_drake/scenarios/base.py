@@ -17,6 +17,7 @@ the goal is ``(hazard_x + GOAL_OFFSET, 0)``.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
@@ -45,6 +46,25 @@ ADMIT_HEIGHT = 0.55
 below this height, m (the authors' baselines)."""
 
 
+class CaseError(ValueError):
+    """A case description that cannot be used (says what is wrong and where)."""
+
+
+_CASE_FIELDS = {
+    "case_id": str,
+    "scenario": str,
+    "seed": int,
+    "hazardous": bool,
+    "horizon": float,
+    "physics_dt": float,
+    "robot_speed": float,
+    "start_x": float,
+    "hazard_x": float,
+}
+"""Required fields of a case and their types (``params`` is an optional object)."""
+_KIND_NAMES = {str: "text", int: "a whole number", bool: "true or false", float: "a number"}
+
+
 @dataclass(frozen=True)
 class CaseSpec:
     """One physical case of a scenario (JSON-serialisable)."""
@@ -70,8 +90,35 @@ class CaseSpec:
         return json.dumps(asdict(self), sort_keys=True)
 
     @staticmethod
-    def from_dict(raw: dict[str, Any]) -> CaseSpec:
-        return CaseSpec(**raw)
+    def from_dict(raw: dict[str, Any], where: str = "case") -> CaseSpec:
+        """A case from its JSON object; :class:`CaseError` naming ``where`` and the field for a
+        missing, unknown or wrongly typed one (a bool is no number, a number must be finite,
+        times and the physics step positive)."""
+        if not isinstance(raw, dict):
+            raise CaseError(f"{where}: expected an object, got {type(raw).__name__}")
+        unknown = sorted(set(raw) - set(_CASE_FIELDS) - {"params"})
+        missing = sorted(set(_CASE_FIELDS) - set(raw))
+        if unknown or missing:
+            raise CaseError(f"{where}: missing fields {missing}, unknown fields {unknown}")
+        values = {}
+        for name, kind in _CASE_FIELDS.items():
+            value = raw[name]
+            if kind is float:
+                ok = isinstance(value, int | float) and not isinstance(value, bool)
+                ok = ok and math.isfinite(value)
+                value = float(value) if ok else value
+            else:
+                ok = isinstance(value, kind) and not (kind is int and isinstance(value, bool))
+            if not ok:
+                raise CaseError(f"{where}: {name} must be {_KIND_NAMES[kind]}, got {value!r}")
+            values[name] = value
+        for name in ("horizon", "physics_dt"):
+            if values[name] <= 0:
+                raise CaseError(f"{where}: {name} must be positive, got {values[name]}")
+        params = raw.get("params", {})
+        if not isinstance(params, dict):
+            raise CaseError(f"{where}: params must be an object, got {type(params).__name__}")
+        return CaseSpec(**values, params=params)
 
 
 @dataclass(frozen=True)

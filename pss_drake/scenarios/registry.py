@@ -7,7 +7,7 @@ import json
 from importlib.resources import files
 from types import ModuleType
 
-from pss_drake.scenarios.base import CaseSpec
+from pss_drake.scenarios.base import CaseError, CaseSpec
 
 SCENARIOS = ("ceiling", "stack", "dominoes")
 """The benchmark's scenarios, in report order."""
@@ -50,13 +50,37 @@ def generate_all(seed: int = CASE_SEED) -> list[CaseSpec]:
 
 
 def load_cases() -> list[CaseSpec]:
-    """The committed base cases."""
-    raw = json.loads(files("pss_drake.models").joinpath(CASES_RESOURCE).read_text())
-    return [CaseSpec.from_dict(c) for c in raw["cases"]]
+    """The committed base cases; :class:`~pss_drake.scenarios.base.CaseError` saying what is
+    wrong with a truncated, mistyped or duplicated file."""
+    return cases_from_text(
+        files("pss_drake.models").joinpath(CASES_RESOURCE).read_text(),
+        f"pss_drake.models/{CASES_RESOURCE}",
+    )
+
+
+def cases_from_text(text: str, source: str) -> list[CaseSpec]:
+    """The cases of a cases file's text (``{"seed": …, "cases": [...]}``), checked: valid
+    JSON, every case well formed (:meth:`CaseSpec.from_dict`), no case id twice."""
+    redo = "regenerate it with `pss-drake cases --regenerate`"
+    try:
+        raw = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise CaseError(f"{source}: not valid JSON ({error}); {redo}") from None
+    if not isinstance(raw, dict) or not isinstance(raw.get("cases"), list):
+        raise CaseError(f"{source}: expected an object with a list of cases; {redo}")
+    cases = [CaseSpec.from_dict(c, f"{source}: case {k}") for k, c in enumerate(raw["cases"])]
+    ids = [c.case_id for c in cases]
+    twice = sorted({i for i in ids if ids.count(i) > 1})
+    if twice:
+        raise CaseError(f"{source}: case ids {twice} appear more than once; {redo}")
+    return cases
 
 
 def case_by_id(case_id: str) -> CaseSpec:
-    for case in load_cases():
+    """The committed base case ``case_id``; ``KeyError`` listing the known ids."""
+    cases = load_cases()
+    for case in cases:
         if case.case_id == case_id:
             return case
-    raise KeyError(f"no base case {case_id!r}; `pss-drake cases` lists them")
+    known = ", ".join(c.case_id for c in cases)
+    raise KeyError(f"no base case {case_id!r}; known: {known}")
