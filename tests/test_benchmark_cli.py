@@ -71,6 +71,7 @@ def test_a_folder_of_other_seeds_cases_is_not_resumed(tmp_path, monkeypatch, cap
     [
         (["--workers", "0"], "--workers: must be at least 1"),
         (["--workers", "-1"], "--workers: must be at least 1"),
+        (["--executor", "ray", "--workers", "0"], "--workers: must be at least 1"),
         (["--poses", "0"], "--poses: must be at least 1"),
         (["--poses", "9"], "--poses: a case has 5 pose variations"),
         (["--cases", "stack_99"], "unknown cases ['stack_99']; known: ceiling, stack"),
