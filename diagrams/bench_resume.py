@@ -28,15 +28,16 @@ COMMAND = (
     "plain_cbf",
     "backup_cbf",
     "--cases",
-    "stack_00",
-    "dominoes_00",
+    "stack",
+    "dominoes",
     "--poses",
     "5",
     "--workers",
     "2",
 )
-"""The small benchmark: 2 methods × 2 cases × 5 poses = 20 episodes of a few seconds."""
-CONFIGURATIONS = 20
+"""The small benchmark: 2 methods × 20 route cases × 5 poses = 200 short episodes, more than
+twenty cut-short runs finish on 2 cores, so that every cycle's kill falls in a run."""
+CONFIGURATIONS = 200
 WORKER_GRACE = 5.0
 """A worker of a killed run must be gone this long after the kill, s."""
 
@@ -78,7 +79,7 @@ def _lines(path: Path) -> tuple[list[dict], int]:
     return rows, broken
 
 
-def cycles(out: Path, n: int = 20, seed: int = 0, kill_after=(2.0, 9.0)) -> dict:
+def cycles(out: Path, n: int = 20, seed: int = 0, kill_after=(2.0, 5.0)) -> dict:
     """Run ``n`` kill-and-resume cycles into ``out`` (a fresh folder), then a last complete
     run; return the counts."""
     rng = np.random.default_rng(seed)
@@ -87,6 +88,7 @@ def cycles(out: Path, n: int = 20, seed: int = 0, kill_after=(2.0, 9.0)) -> dict
     environ = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     kept: set[str] = set()
     lost = torn_after_kill = orphans = killed = 0
+    rows_after: list[int] = []
     for _ in range(n):
         process = subprocess.Popen(
             command, env=environ, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
@@ -107,6 +109,7 @@ def cycles(out: Path, n: int = 20, seed: int = 0, kill_after=(2.0, 9.0)) -> dict
         now = {json.dumps(r, sort_keys=True) for r in rows}
         lost += len(kept - now)
         kept |= now
+        rows_after.append(len(rows))
     final = subprocess.run(command, env=environ, capture_output=True, text=True)
     rows, broken = _lines(out / RESULTS_FILE)
     now = {json.dumps(r, sort_keys=True) for r in rows}
@@ -124,4 +127,5 @@ def cycles(out: Path, n: int = 20, seed: int = 0, kill_after=(2.0, 9.0)) -> dict
         "configurations_done": len(done),
         "configurations": CONFIGURATIONS,
         "final_exit_status": final.returncode,
+        "rows_after_each_cycle": rows_after,
     }
