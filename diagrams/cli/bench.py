@@ -11,21 +11,20 @@ import numpy as np
 from . import CliError, add_json, emit, non_negative_int, positive_float, positive_int
 
 
+def _bench(sub, name: str, text: str) -> argparse.ArgumentParser:
+    parser = sub.add_parser(name, help=text, description=text)
+    add_json(parser)
+    return parser
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="bench", required=True, metavar="BENCH")
-    walk = sub.add_parser(
-        "locomotion",
-        help="falls, tracking, braking and speed of the walking Go1",
-        description="falls, tracking, braking and speed of the walking Go1",
-    )
+    walk = _bench(sub, "locomotion", "falls, tracking, braking and speed of the walking Go1")
     walk.add_argument("--episodes", type=positive_int, default=50, help="random sequences")
     walk.add_argument("--duration", type=positive_float, default=20.0, help="seconds each")
     walk.add_argument("--seed", type=non_negative_int, default=0)
-    add_json(walk)
-    cbf = sub.add_parser(
-        "filter",
-        help="per-tick latency of the Backup CBF filter (rows + QP), OSQP and DAQP",
-        description="per-tick latency of the Backup CBF filter (rows + QP), OSQP and DAQP",
+    cbf = _bench(
+        sub, "filter", "per-tick latency of the Backup CBF filter (rows + QP), OSQP and DAQP"
     )
     cbf.add_argument("--ticks", type=positive_int, default=1000, help="timed ticks per case")
     cbf.add_argument("--seed", type=non_negative_int, default=0, help="scene seed")
@@ -35,31 +34,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     cbf.add_argument(
         "--no-system", action="store_true", help="skip the Drake system timings (core only)"
     )
-    add_json(cbf)
-    start = sub.add_parser(
-        "startup",
-        help="how fast `pss-drake --help` starts, against `python -c 'import numpy'`",
-        description="how fast `pss-drake --help` starts, against `python -c 'import numpy'`",
+    start = _bench(
+        sub, "startup", "how fast `pss-drake --help` starts, against `python -c 'import numpy'`"
     )
     start.add_argument("--repeat", type=positive_int, default=20, help="timed runs of each")
-    add_json(start)
-    parse = sub.add_parser(
-        "parser",
-        help="the model-answer parser: time on pathological answers, and a fuzz run",
-        description="the model-answer parser: time on pathological answers, and a fuzz run",
+    parse = _bench(
+        sub, "parser", "the model-answer parser: time on pathological answers, and a fuzz run"
     )
     parse.add_argument("--answers", type=positive_int, default=20_000, help="fuzzed answers")
     parse.add_argument("--seed", type=non_negative_int, default=0)
-    add_json(parse)
-    resume = sub.add_parser(
-        "resume",
-        help="kill-and-resume cycles of a small benchmark: rows lost, workers left",
-        description="kill-and-resume cycles of a small benchmark: rows lost, workers left",
+    resume = _bench(
+        sub, "resume", "kill-and-resume cycles of a small benchmark: rows lost, workers left"
     )
     resume.add_argument("--cycles", type=positive_int, default=20)
     resume.add_argument("--seed", type=non_negative_int, default=0)
     resume.add_argument("--out", type=Path, required=True, help="a fresh results folder")
-    add_json(resume)
 
 
 def main(args: argparse.Namespace) -> int:
