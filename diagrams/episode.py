@@ -24,7 +24,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-import mujoco
 import numpy as np
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import Context, Diagram, DiagramBuilder, EventStatus, System
@@ -444,7 +443,6 @@ __all__ = [
     "add_visualizer",
     "build_episode",
     "episode_scene",
-    "mujoco",
     "run_episode",
     "start_pose",
 ]
