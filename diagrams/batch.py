@@ -229,15 +229,15 @@ def run_configuration(config: Configuration) -> dict:
         from pss_drake.diagrams.episode import build_episode, run_episode
 
         episode = build_episode(config.case, config.method, pose_index=config.pose_index)
-        return _with_calibration(config, run_episode(episode))
+        return run_episode(episode)  # the row names its calibration itself
     except Exception as error:  # noqa: BLE001 - every failure must become a row
         return _with_calibration(config, error_row(config, error))
 
 
 def _with_calibration(config: Configuration, row: dict) -> dict:
-    """``row`` with the calibration it was run with
+    """An error ``row`` with the calibration it was run with
     (:meth:`~pss_drake.diagrams.methods.MethodSpec.calibration_label`), for a calibrated
-    method."""
+    method, as :func:`~pss_drake.diagrams.episode.run_episode` names it in an episode's row."""
     label = config.method.calibration_label()
     return row if label is None else {**row, "calibration": label}
 

@@ -125,9 +125,6 @@ class CurrentGeometryOccupancy:
     def add(self, builder, parts: EpisodeParts) -> System:
         return parts.object_geometry
 
-    def calibration_set(self) -> None:
-        return None
-
 
 @dataclass(frozen=True)
 class PredictedOccupancy:

@@ -47,15 +47,11 @@ def cluster_bootstrap(
 def case_interval(values: np.ndarray, clusters: np.ndarray) -> tuple[float, float]:
     """Exact (Clopper–Pearson) interval of the mean of ``values`` over its ``clusters``: each
     cluster's mean counted as one trial (a fraction of a success where its episodes differ)."""
-    from scipy import stats
+    from pss_drake.calibration.conformal import clopper_pearson
 
     ids, inverse = np.unique(clusters, return_inverse=True)
     means = np.bincount(inverse, weights=values) / np.bincount(inverse)
-    n, k = ids.size, float(means.sum())
-    alpha = 1.0 - CONFIDENCE
-    low = 0.0 if k <= 0 else float(stats.beta.ppf(alpha / 2, k, n - k + 1))
-    high = 1.0 if k >= n else float(stats.beta.ppf(1 - alpha / 2, k + 1, n - k))
-    return low, high
+    return clopper_pearson(float(means.sum()), ids.size, CONFIDENCE)
 
 
 def summarize_rows(rows: list[dict]) -> dict:

@@ -13,12 +13,12 @@ POSES = 5
 
 def known_case(case_id: str):
     """The committed base case ``case_id``; :class:`CliError` listing the known ids."""
-    from pss_drake.scenarios.registry import load_cases
+    from pss_drake.scenarios.registry import case_by_id
 
-    cases = {c.case_id: c for c in load_cases()}
-    if case_id not in cases:
-        raise CliError(f"unknown case {case_id!r}; known: {', '.join(cases)}")
-    return cases[case_id]
+    try:
+        return case_by_id(case_id)
+    except KeyError as error:
+        raise CliError(error.args[0]) from None
 
 
 def pose_index(text: str) -> int:

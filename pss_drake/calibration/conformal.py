@@ -171,13 +171,14 @@ class Coverage:
     confidence: float
 
 
-def clopper_pearson(k: int, n: int, confidence: float = CONFIDENCE) -> tuple[float, float]:
-    """Exact binomial interval for a rate from ``k`` successes in ``n`` trials."""
+def clopper_pearson(k: float, n: int, confidence: float = CONFIDENCE) -> tuple[float, float]:
+    """Exact binomial interval for a rate from ``k`` successes in ``n`` trials (``k`` may be a
+    fractional count, a sum of per-cluster rates: the beta quantiles take it as it is)."""
     from scipy import stats  # scipy costs 0.3 s to import; only coverage reports need it
 
     alpha = 1.0 - confidence
-    lower = 0.0 if k == 0 else float(stats.beta.ppf(alpha / 2, k, n - k + 1))
-    upper = 1.0 if k == n else float(stats.beta.ppf(1 - alpha / 2, k + 1, n - k))
+    lower = 0.0 if k <= 0 else float(stats.beta.ppf(alpha / 2, k, n - k + 1))
+    upper = 1.0 if k >= n else float(stats.beta.ppf(1 - alpha / 2, k + 1, n - k))
     return lower, upper
 
 

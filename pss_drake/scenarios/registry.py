@@ -83,4 +83,4 @@ def case_by_id(case_id: str) -> CaseSpec:
         if case.case_id == case_id:
             return case
     known = ", ".join(c.case_id for c in cases)
-    raise KeyError(f"no base case {case_id!r}; known: {known}")
+    raise KeyError(f"unknown case {case_id!r}; known: {known}")
