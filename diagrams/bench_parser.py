@@ -66,7 +66,7 @@ def _valid(rng: np.random.Generator) -> tuple[PredictionRequest, object]:
         return CEILING_REQUEST, {
             "id": "panel",
             "attachment_state": "loose",
-            "evolution": "supported",
+            "evolution": "free_fall",
             "release_interval_s": [lo, lo + float(rng.uniform(0.0, 4.0))],
             "motion": "hangs from one support",
         }

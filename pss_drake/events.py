@@ -1,10 +1,11 @@
 """The event schema: what a predictor says about each object, strictly validated.
 
-Every predictor backend (world model, VLM, replay, oracle) returns an
-:class:`EventPrediction`: per object of the inventory, its attachment state and either a
-*mechanism* with timing (supported / free fall / rest, with an interval of release times
-for support loss) or a *displacement forecast* (five ``[dt, dx, dy, dz]`` rows at
-dt = 0.5 ... 2.5 s, displacements from the object's current centre).
+Every predictor backend (world model, VLM, replay, oracle) returns an :class:`EventPrediction`:
+per object of the inventory, its attachment state and either a *mechanism* with timing, in the
+authors' convention: ``supported`` (a secure object that stays up), ``free_fall`` (falling now,
+or with ``release_interval_s`` ``[a, b]`` a release at some time between a and b s after the
+observation, then a fall) or ``rest`` (on the floor) or a *displacement forecast* (five ``[dt,
+dx, dy, dz]`` rows at dt = 0.5 ... 2.5 s, displacements from the object's current centre).
 
 Validation is strict: required fields, finite numbers, ranges, the dt grid, known object
 ids, physically possible speeds. Anything invalid makes the whole prediction invalid, which
@@ -265,8 +266,13 @@ def parse_object_event(raw: Any, *, known_ids: Sequence[str]) -> ObjectEvent:
     if "release_interval_s" not in raw:
         raise SchemaError(f"{what}: missing field 'release_interval_s' (null if none)")
     interval = parse_release_interval(raw["release_interval_s"], what)
-    if mechanism == "supported" and attachment in ("detached", "grounded"):
-        raise SchemaError(f"{what}: a {attachment} object cannot be 'supported'")
+    if mechanism == "supported" and (attachment != "secure" or interval is not None):
+        raise SchemaError(
+            f"{what}: 'supported' means it stays up: only a secure object, with no release"
+            " interval (a future release is 'free_fall' with its interval)"
+        )
+    if mechanism == "rest" and interval is not None:
+        raise SchemaError(f"{what}: an object at rest takes no release interval")
     return ObjectEvent(object_id, attachment, mechanism, interval, None, description)
 
 

@@ -3,11 +3,12 @@
 Each object's event becomes one or more *hypotheses* (3-D trajectories over future time
 ``s = τ − t_k``):
 
-- ``supported``: the object stays at its current centre until its release; with a release
-  interval ``[a, b]`` there are :attr:`MotionConfig.n_release` (17) release times evenly
-  spaced in ``[a, b]`` (one if ``a == b``); without an interval it never releases within the
-  horizon.
-- ``free_fall``: released now (``s = 0``).
+- ``supported`` (a secure object): it stays at its current centre; it never releases within
+  the horizon.
+- ``free_fall`` with a release interval ``[a, b]`` (the authors' convention: a future
+  release): it stays at its current centre until its release, at one of
+  :attr:`MotionConfig.n_release` (17) release times evenly spaced in ``[a, b]`` (one if
+  ``a == b``); without an interval it is released now (``s = 0``).
 - *released out of view*: an interval that starts now (``a = 0``) or a free fall, on a track
   whose latest sample is ``A`` s older than ``t_k``, also gets :attr:`MotionConfig.n_release`
   release times evenly spaced in ``[−A, 0)``: nothing seen since rules out that the object
@@ -46,8 +47,10 @@ the plane at every node.
 be older than ``t_k`` (the camera-tracker pipeline lags a frame or two; an object out of view
 keeps its last sample), carried on at the measured planar velocity for up to
 :attr:`MotionConfig.carry_on` s, or until it lands if it was seen falling
-(:attr:`MotionConfig.land_speed`); an object not seen yet is where the inventory placed
-it. Every backend's answer is relative to this centre.
+(:attr:`MotionConfig.land_speed`). An object never seen by ``t_k`` has no centre (the
+information contract gives no pose): its forecast is :func:`unseen_forecast`, with no node in
+the plane, so the occupancy has no disk for it until it is seen. Every backend's answer is
+relative to this centre.
 """
 
 from __future__ import annotations
@@ -179,12 +182,12 @@ def release_times(
     past = np.zeros(0)
     if age > 0.0:
         past = np.linspace(-float(age), 0.0, config.n_release, endpoint=False)
-    if event.mechanism == "free_fall":
-        return np.concatenate([past, np.zeros(1)])
-    if event.mechanism == "supported" and event.release_interval is not None:
+    if event.mechanism == "free_fall" and event.release_interval is not None:
         a, b = (float(x) for x in event.release_interval)
         now = np.linspace(a, b, config.n_release) if b > a else np.array([a])
         return np.concatenate([past, now]) if a == 0.0 else now
+    if event.mechanism == "free_fall":
+        return np.concatenate([past, np.zeros(1)])
     if event.mechanism in ("supported", "rest"):
         return np.array([np.inf])
     raise ForecastError(f"object {event.object_id}: no motion model for {event.mechanism!r}")
@@ -301,7 +304,7 @@ def centre_at(track: ObjectTrack, t_k: float, max_age: float | None = None) -> n
 
 def sample_age(track: ObjectTrack, t_k: float) -> float:
     """How much older than ``t_k`` the track's latest sample at or before it is [s]; 0
-    without one (an object not seen yet starts where it was placed, at rest)."""
+    without one."""
     i = latest_sample(track, t_k)
     return max(0.0, float(t_k - float(np.asarray(track.times)[i]))) if i >= 0 else 0.0
 
@@ -340,13 +343,9 @@ def reference_centre(
 ) -> np.ndarray | None:
     """Where the object is taken to be at ``t_k`` (3,): :func:`centre_at` carried on at the
     track's planar velocity for ``min(age, carry_on)`` s, less for one seen falling (see the
-    module docstring); an object never seen is where the inventory placed it
-    (:attr:`~pss_drake.scenarios.base.SceneObject.placed`). None as :func:`centre_at`
-    otherwise."""
+    module docstring). None as :func:`centre_at` (an object never seen has no centre)."""
     center = centre_at(track, t_k, config.max_track_age)
     if center is None:
-        if np.asarray(track.times).size == 0 and obj is not None and obj.placed is not None:
-            return np.array(obj.placed, dtype=float)  # not seen yet: where it was placed
         return None
     age = sample_age(track, t_k)
     velocity = np.asarray(track.velocity, dtype=float)
@@ -406,6 +405,28 @@ def forecast_object(
     return ObjectForecast(event.object_id, *arrays, half_height=float(half))
 
 
+def never_seen(track: ObjectTrack, t_k: float) -> bool:
+    """Whether ``track`` has no sample at or before ``t_k``: the object has no pose yet."""
+    return latest_sample(track, t_k) < 0
+
+
+def unseen_forecast(object_id: str, t_k: float, s: np.ndarray) -> ObjectForecast:
+    """The forecast of an object never seen by ``t_k`` at future times ``s``: no hypothesis,
+    a NaN mean and no node in the plane (``low`` false: no disk; the occupancy parks it)."""
+    s = np.asarray(s, dtype=float)
+    arrays = (
+        t_k + s,
+        np.full((s.size, 2), np.nan),
+        np.zeros(s.size),
+        np.zeros((0, s.size, 3)),
+        np.zeros(s.size, dtype=bool),
+        np.zeros(0),
+    )
+    for a in arrays:
+        a.setflags(write=False)
+    return ObjectForecast(object_id, *arrays, half_height=0.0)
+
+
 def forecast(
     prediction: EventPrediction,
     tracks: Tracks,
@@ -435,6 +456,10 @@ def forecast(
             track = tracks.get(obj.object_id)
         except KeyError as missing:
             raise ForecastError(f"no event or track for object {missing}") from None
+        s = native_future_times(event, config) if future_times is None else future_times
+        if never_seen(track, t_k):
+            out.append(unseen_forecast(obj.object_id, t_k, s))
+            continue
         center = reference_centre(track, t_k, obj, config)
         if center is None:
             times = np.asarray(track.times, dtype=float)
@@ -444,7 +469,6 @@ def forecast(
                 f"{span}, max age {config.max_track_age})"
             )
         half = half_height(obj, np.asarray(track.extent, dtype=float))
-        s = native_future_times(event, config) if future_times is None else future_times
         velocity = np.asarray(track.velocity)
         age = sample_age(track, t_k)
         out.append(forecast_object(event, center, velocity, half, t_k, s, config, age))

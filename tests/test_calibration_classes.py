@@ -71,7 +71,7 @@ TRACKS = Tracks(
         track("ball", (0.0, 1.0, 0.15), (0.6, -0.2, 0.0), extent=(0.3, 0.3, 0.3)),
     ),
 )
-PANEL_EVENT = ObjectEvent("panel", "loose", "supported", (1.0, 3.0))
+PANEL_EVENT = ObjectEvent("panel", "loose", "free_fall", (1.0, 3.0))
 BALL_EVENT = ObjectEvent("ball", "uncertain", "displacement", None, ROWS)
 PREDICTION = EventPrediction(T_K, (PANEL_EVENT, BALL_EVENT))
 

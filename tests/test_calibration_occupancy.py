@@ -31,7 +31,6 @@ from pss_drake.calibration.index_set import (
 from pss_drake.calibration.occupancy import PARKED_CENTER, predicted_occupancy
 from pss_drake.events import EventPrediction, ObjectEvent, Tracks
 from pss_drake.motion import MotionConfig, disk_nodes, forecast
-from pss_drake.scenarios.base import SceneObject
 from pss_drake.systems.conformal import ConformalOccupancy
 
 
@@ -148,27 +147,16 @@ def test_a_class_split_calibration_looks_sigma_up_under_the_answer_class():
         + forecast(PREDICTION, TRACKS, [BALL], future_times=occ.times - T_K)[0].spread[at]
     )
     np.testing.assert_allclose(occ.radii[1, at], radius + 2.0 * cal.sigma[row["moving"], 1, 1])
-    # A ball with no measured sample by t_k (drawn where it was placed) is looked up unseen.
+    # A ball with no sample by t_k has no pose: it is filed unseen, and has no disk.
     unseen = Tracks(T_K, (TRACKS.get("panel"), never_seen("ball")))
-    placed = SceneObject(
-        "ball",
-        "ball",
-        BALL.radius,
-        shape="sphere",
-        size=(BALL.radius,),
-        placed=(2.0, 0.5, BALL.radius),
-    )
     assert answer_class(PREDICTION, unseen, "ball") == "unseen"
     assert answer_class(PREDICTION, TRACKS, "ball") == "moving"
-    occ = predicted_occupancy(PREDICTION, unseen, [PANEL, placed], cal)
+    occ = predicted_occupancy(PREDICTION, unseen, [PANEL, BALL], cal)
     assert occ.classes == ("moving", "unseen"), "the occupancy says what each radius was"
-    no_margin = predicted_occupancy(PREDICTION, unseen, [PANEL, placed])
+    no_margin = predicted_occupancy(PREDICTION, unseen, [PANEL, BALL])
     assert no_margin.classes == ("moving", "unseen"), "without a calibration too"
-    at = np.isclose(occ.times - T_K, 0.5)
-    spread = forecast(PREDICTION, unseen, [placed], future_times=occ.times - T_K)[0].spread[at]
-    np.testing.assert_allclose(
-        occ.radii[1, at], BALL.radius + spread + 2.0 * cal.sigma[row["unseen"], 1, 1]
-    )
+    np.testing.assert_array_equal(occ.radii[1], 0.0)
+    assert np.all(occ.centers[1] == PARKED_CENTER)
     # A lost ball, in its own row.
     stale = Tracks(T_K, (TRACKS.get("panel"), aged(TRACKS.get("ball"), LOST_AGE + 0.5)))
     lost = predicted_occupancy(PREDICTION, stale, [PANEL, BALL], cal)

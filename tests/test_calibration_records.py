@@ -20,6 +20,7 @@ from pss_drake.calibration.records import (
     trajectory_errors,
 )
 from pss_drake.events import EventPrediction, ObjectEvent, ObjectTrack, Tracks
+from pss_drake.knowledge import ObjectKnowledge
 from pss_drake.mujoco_world import INTEGRATION
 from pss_drake.predictors.base import PredictionRequest
 from pss_drake.scenarios.base import SceneObject
@@ -181,7 +182,8 @@ def test_saved_answers_give_back_the_records_and_their_classes():
     region = (-1.0, 3.0, 1.0)
     text = answers_to_json(records, [BALL, BOX], region)
     back, inventory, got_region = answers_from_json(text)
-    assert inventory == (BALL, BOX) and got_region == region
+    assert inventory == tuple(ObjectKnowledge.of(o) for o in (BALL, BOX))
+    assert got_region == region
     assert [r.t_k for r in back] == [r.t_k for r in records]
     assert not back[-1].prediction.valid and back[-1].prediction.reason == "bad json"
     assert back[-1].latency == 0.25 and np.isnan(back[-1].tracks.get("box").last_seen)

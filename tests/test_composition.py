@@ -15,7 +15,6 @@ from pss_drake.diagrams.methods import METHODS, MethodSpec
 from pss_drake.diagrams.perception import PssPerception
 from pss_drake.occupancy import disks_now
 from pss_drake.predictors.world_model import WorldModelPredictor
-from pss_drake.scenarios.base import placed_inventory
 from pss_drake.scenarios.registry import case_by_id
 from pss_drake.systems.filters import BackupCbfFilter, PlainCbfFilter
 
@@ -85,7 +84,7 @@ def test_pss_by_swapping_the_occupancy_source_is_the_benchmarks_pss(case, policy
     pss_config = METHODS["pss"].filter_config(case)
     perception = PssPerception(
         model=model,
-        inventory=placed_inventory(model, parts.scene.objects),
+        inventory=parts.scene.objects,
         scenario=case.scenario,
         predictor=WorldModelPredictor(),
         calibration=shipped_calibration().part(case.scenario),

@@ -49,16 +49,19 @@ descriptions = st.text(max_size=40) | st.sampled_from(["```", "a ```json b", "<t
 
 @st.composite
 def ceiling_events(draw):
+    """A valid ceiling answer in the authors' convention: ``supported`` only for a secure
+    object and without an interval, ``rest`` without one, ``free_fall`` with or without."""
     attachment = draw(st.sampled_from(ATTACHMENT_STATES))
-    mechanisms = [
-        m for m in MECHANISMS if not (m == "supported" and attachment in ("detached", "grounded"))
-    ]
+    mechanisms = [m for m in MECHANISMS if not (m == "supported" and attachment != "secure")]
+    mechanism = draw(st.sampled_from(mechanisms))
     bounds = st.floats(0.0, RELEASE_WINDOW, allow_nan=False)
-    interval = draw(st.none() | st.lists(bounds, min_size=2, max_size=2).map(sorted))
+    interval = None
+    if mechanism == "free_fall":
+        interval = draw(st.none() | st.lists(bounds, min_size=2, max_size=2).map(sorted))
     event = {
         "id": "panel",
         "attachment_state": attachment,
-        "evolution": draw(st.sampled_from(mechanisms)),
+        "evolution": mechanism,
         "release_interval_s": interval,
     }
     if draw(st.booleans()):
@@ -159,6 +162,40 @@ def test_an_empty_thinking_block_is_tolerated_but_thinking_is_not():
 
 
 # --- malformed answers are never accepted ----------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("attachment", "mechanism", "interval", "match"),
+    [
+        ("secure", "supported", [1.0, 2.0], "'supported' means it stays up"),
+        ("secure", "supported", [0.0, 0.0], "'supported' means it stays up"),
+        ("loose", "supported", None, "'supported' means it stays up"),
+        ("uncertain", "supported", [1.0, 2.0], "'supported' means it stays up"),
+        ("detached", "supported", None, "'supported' means it stays up"),
+        ("grounded", "supported", None, "'supported' means it stays up"),
+        ("grounded", "rest", [0.0, 1.0], "at rest takes no release interval"),
+        ("secure", "rest", [2.0, 3.0], "at rest takes no release interval"),
+    ],
+)
+def test_mechanisms_outside_the_authors_convention_are_schema_errors(
+    attachment, mechanism, interval, match
+):
+    # A future release is free_fall with its interval; supported stays up (secure, no
+    # interval); rest takes no interval.
+    from pss_drake.events import parse_object_event
+
+    raw = {
+        "id": "panel",
+        "attachment_state": attachment,
+        "evolution": mechanism,
+        "release_interval_s": interval,
+    }
+    with pytest.raises(SchemaError, match=match):
+        parse_object_event(raw, known_ids=["panel"])
+    assert match in _invalid(CEILING, json.dumps(raw))  # the whole answer is invalid
+    future = {**raw, "evolution": "free_fall", "release_interval_s": [1.0, 2.0]}
+    event = parse_object_event(future, known_ids=["panel"])
+    assert (event.mechanism, event.release_interval) == ("free_fall", (1.0, 2.0))
 
 
 @FUZZ

@@ -224,7 +224,7 @@ def test_a_pathological_answer_is_invalid_and_does_not_hang(text):
 )
 def test_huge_numbers_are_invalid_answers_not_exceptions(number, reason):
     text = (
-        '{"id": "panel", "attachment_state": "loose", "evolution": "supported",'
+        '{"id": "panel", "attachment_state": "loose", "evolution": "free_fall",'
         f' "release_interval_s": [{number}, 2.0]}}'
     )
     prediction = parse_answer(CEILING, text, source="vlm")

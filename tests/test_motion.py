@@ -16,6 +16,7 @@ from pss_drake.motion import (
     half_height,
     landing_time,
     mechanism_future_times,
+    never_seen,
     reference_centre,
     resting_height,
 )
@@ -49,7 +50,7 @@ def _panel_forecast(event, center=(1.2, 0.0, 2.0), velocity=(0.0, 0.0, 0.0), con
 
 
 def test_mechanism_grid_is_t_k_then_80_steps_of_a_tenth():
-    f = _panel_forecast(ObjectEvent("panel", "loose", "supported", (1.0, 3.0)))
+    f = _panel_forecast(ObjectEvent("panel", "loose", "free_fall", (1.0, 3.0)))
     assert f.times.shape == (81,)
     assert f.times[0] == T_K
     np.testing.assert_allclose(np.diff(f.times), 0.1, atol=1e-9)
@@ -103,7 +104,7 @@ def test_seventeen_release_times_evenly_spaced(a, width):
     b = min(a + width, 8.0)
     if b <= a:
         return
-    f = _panel_forecast(ObjectEvent("panel", "loose", "supported", (a, b)))
+    f = _panel_forecast(ObjectEvent("panel", "loose", "free_fall", (a, b)))
     r = f.release_times
     assert r.shape == (17,)
     assert r[0] == pytest.approx(a) and r[-1] == pytest.approx(b)
@@ -118,7 +119,7 @@ def test_seventeen_release_times_evenly_spaced(a, width):
 
 def test_equal_release_bounds_give_one_hypothesis_and_no_spread():
     f = _panel_forecast(
-        ObjectEvent("panel", "loose", "supported", (2.0, 2.0)), velocity=(0.3, -0.2, 0.0)
+        ObjectEvent("panel", "loose", "free_fall", (2.0, 2.0)), velocity=(0.3, -0.2, 0.0)
     )
     assert f.n_hypotheses == 1
     np.testing.assert_array_equal(f.spread, 0.0)
@@ -133,7 +134,7 @@ def test_equal_release_bounds_give_one_hypothesis_and_no_spread():
     z0=st.floats(0.5, 3.0),
 )
 def test_mean_and_spread_enclose_every_hypothesis(interval, velocity, z0):
-    event = ObjectEvent("panel", "loose", "supported", tuple(interval))
+    event = ObjectEvent("panel", "loose", "free_fall", tuple(interval))
     f = _panel_forecast(event, center=(1.0, 0.2, z0), velocity=velocity)
     distance = np.linalg.norm(f.trajectories[..., :2] - f.mean_xy[None], axis=-1)
     assert np.all(distance <= f.spread[None] + 1e-12)
@@ -148,7 +149,7 @@ def test_mean_and_spread_enclose_every_hypothesis(interval, velocity, z0):
 )
 def test_interpolated_disk_encloses_interpolated_hypotheses(velocity, tau):
     f = _panel_forecast(
-        ObjectEvent("panel", "loose", "supported", (0.5, 4.0)), velocity=(*velocity, 0.0)
+        ObjectEvent("panel", "loose", "free_fall", (0.5, 4.0)), velocity=(*velocity, 0.0)
     )
     occ = Occupancy(f.mean_xy[None], f.spread[None], f.times, T_K)
     t = T_K + np.asarray(tau)
@@ -170,7 +171,7 @@ def test_supported_without_interval_and_rest_stay_put():
 
 
 def test_hanging_panel_is_high_until_it_has_come_down():
-    f = _panel_forecast(ObjectEvent("panel", "loose", "supported", (1.0, 1.0)))
+    f = _panel_forecast(ObjectEvent("panel", "loose", "free_fall", (1.0, 1.0)))
     s = f.times - T_K
     lowest = f.trajectories[0, :, 2] - HALF
     # Low from 0.55 m plus the mechanism margin (0.5 m): the measured centre lags.
@@ -179,7 +180,7 @@ def test_hanging_panel_is_high_until_it_has_come_down():
     first = int(np.argmax(f.low))
     assert 1.0 < s[first] < 1.0 + np.sqrt(2 * (2.0 - 1.05) / GRAVITY) + 0.1 + 1e-9
     strict = _panel_forecast(
-        ObjectEvent("panel", "loose", "supported", (1.0, 1.0)), config=MotionConfig(low_margin=0)
+        ObjectEvent("panel", "loose", "free_fall", (1.0, 1.0)), config=MotionConfig(low_margin=0)
     )
     np.testing.assert_array_equal(strict.low, lowest <= 0.55)
     disk = disk_nodes(f.low)
@@ -244,8 +245,10 @@ def test_centre_is_the_sample_the_predictor_saw_at_t_k():
         np.testing.assert_allclose(f.trajectories[0, 0], [expected, 0.0, 2.0])
     late = forecast(EventPrediction(5.0, events), tracks, [PANEL])[0]
     np.testing.assert_allclose(late.trajectories[0, 0], [1.4 + 0.4 * 0.5, 0.0, 2.0])
-    with pytest.raises(ForecastError, match="no measured centre"):
-        forecast(EventPrediction(1.0, events), tracks, [PANEL])
+    # Before its first sample the object was never seen: no centre, no disk (not an error).
+    before = forecast(EventPrediction(1.0, events), tracks, [PANEL])[0]
+    assert np.isnan(before.mean_xy).all() and not before.low.any()
+    # Seen, but longer ago than max_track_age: no measured centre.
     fresh = MotionConfig(max_track_age=0.2)
     forecast(EventPrediction(3.1, events), tracks, [PANEL], fresh)
     with pytest.raises(ForecastError, match="no measured centre"):
@@ -253,7 +256,7 @@ def test_centre_is_the_sample_the_predictor_saw_at_t_k():
 
 
 def test_invalid_or_incomplete_inputs_raise():
-    event = ObjectEvent("panel", "loose", "supported", (1.0, 2.0))
+    event = ObjectEvent("panel", "loose", "free_fall", (1.0, 2.0))
     tracks = Tracks(T_K, (_track("panel", (1.2, 0.0, 2.0)),))
     with pytest.raises(ForecastError, match="invalid prediction"):
         forecast(EventPrediction.invalid(T_K, "bad json"), tracks, [PANEL])
@@ -340,14 +343,47 @@ def test_a_box_seen_falling_is_carried_on_only_until_it_lands():
     )
 
 
-def test_an_object_not_seen_yet_is_where_the_inventory_placed_it():
-    placed = SceneObject("ball", "ball", 0.15, shape="sphere", size=(0.15,), placed=(2, 3, 0.15))
+def test_an_object_never_seen_has_no_centre_and_no_disk():
+    # The information contract gives no pose: an object never seen by t_k is nowhere the
+    # forecast can say, so it gets no disk until it is seen (not a ForecastError, which
+    # would make the whole plane occupied).
+    ball = SceneObject("ball", "ball", 0.15, shape="sphere", size=(0.15,))
     unseen = ObjectTrack(
         "ball", np.zeros(0), np.zeros((0, 3)), np.full(3, np.nan), np.zeros(3), False, np.nan
     )
-    np.testing.assert_allclose(reference_centre(unseen, 1.0, placed), [2.0, 3.0, 0.15])
-    bare = SceneObject("ball", "ball", 0.15, shape="sphere", size=(0.15,))
-    assert reference_centre(unseen, 1.0, bare) is None
+    assert never_seen(unseen, 1.0)
+    assert reference_centre(unseen, 1.0, ball) is None
+    later = _track("ball", (2.0, 3.0, 0.15), t=2.0)  # first seen at 1.95 s
+    assert never_seen(later, 1.0) and not never_seen(later, 2.0)
+    still = np.column_stack([DISPLACEMENT_DT, np.zeros((5, 3))])
+    for track in (unseen, later):
+        for event in (
+            ObjectEvent("ball", "uncertain", "displacement", None, still),
+            ObjectEvent("ball", "detached", "free_fall", None),
+        ):
+            f = forecast(EventPrediction(1.0, (event,)), Tracks(1.0, (track,)), [ball])[0]
+            assert f.object_id == "ball" and f.n_hypotheses == 0
+            assert f.times[0] == 1.0 and f.times.shape == f.low.shape == f.spread.shape
+            assert np.isnan(f.mean_xy).all() and not f.low.any()
+            assert not disk_nodes(f.low).any()  # no node in the plane: no disk
+    # On a common grid as well, beside a seen object, which keeps its disk.
+    s = np.array([0.0, 0.5, 1.0])
+    box = SceneObject("box", "box", 0.3, shape="box", size=(0.4, 0.4, 0.4))
+    both = forecast(
+        EventPrediction(
+            1.0,
+            (
+                ObjectEvent("ball", "uncertain", "free_fall", None),
+                ObjectEvent("box", "grounded", "rest", None),
+            ),
+        ),
+        Tracks(1.0, (unseen, _track("box", (1.0, 0.0, 0.2), t=1.0))),
+        [ball, box],
+        future_times=s,
+    )
+    np.testing.assert_allclose(both[0].times, 1.0 + s)
+    assert not both[0].low.any() and both[1].low.all()
+    np.testing.assert_allclose(both[1].mean_xy, np.tile([1.0, 0.0], (3, 1)))
 
 
 def test_a_release_due_now_on_a_stale_track_may_have_happened_out_of_view():
@@ -356,7 +392,7 @@ def test_a_release_due_now_on_a_stale_track_may_have_happened_out_of_view():
     def panel(event):
         return forecast(EventPrediction(T_K, (event,)), stale, [PANEL], MotionConfig())[0]
 
-    due = panel(ObjectEvent("panel", "loose", "supported", (0.0, 3.0)))
+    due = panel(ObjectEvent("panel", "loose", "free_fall", (0.0, 3.0)))
     r = due.release_times
     assert r.shape == (34,)
     np.testing.assert_allclose(r[:17], np.linspace(-1.0, 0.0, 17, endpoint=False))
@@ -368,7 +404,7 @@ def test_a_release_due_now_on_a_stale_track_may_have_happened_out_of_view():
     falling = panel(ObjectEvent("panel", "detached", "free_fall"))
     assert falling.release_times.shape == (18,) and falling.low[0]
     # Not due before a: the interval alone.
-    later = panel(ObjectEvent("panel", "loose", "supported", (0.5, 3.0)))
+    later = panel(ObjectEvent("panel", "loose", "free_fall", (0.5, 3.0)))
     assert later.release_times.shape == (17,) and not later.low[0]
 
 

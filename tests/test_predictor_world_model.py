@@ -8,10 +8,21 @@ import inspect
 import numpy as np
 import pytest
 
+from pss_drake.calibration.occupancy import predicted_occupancy
 from pss_drake.events import DISPLACEMENT_DT, ObjectTrack, Tracks
+from pss_drake.knowledge import MATERIALS, ObjectKnowledge, SceneKnowledge
 from pss_drake.predictors.base import PredictionRequest, Predictor
+from pss_drake.predictors.observed import UNSEEN_MOTION
 from pss_drake.predictors.release_prior import ReleasePrior, load_prior
-from pss_drake.predictors.rollout import RolloutConfig, _ages, _lagged_start, _landing, _poses
+from pss_drake.predictors.rollout import (
+    RolloutConfig,
+    _ages,
+    _lagged_start,
+    _landing,
+    _poses,
+    friction_range,
+    mass_range,
+)
 from pss_drake.predictors.world_model import WorldModelConfig, WorldModelPredictor
 from pss_drake.scenarios import ceiling, registry
 from pss_drake.scenarios.base import SceneObject
@@ -90,7 +101,7 @@ def test_level_panel_inside_the_level_window_may_fall(predictor):
     lo, hi = predictor.prior.level_interval
     req = panel_request(3.0, lambda t: np.full_like(t, 2.0), LEVEL_EXTENT)
     e = predictor.predict(req).event("panel")
-    assert (e.attachment_state, e.mechanism) == ("uncertain", "supported")
+    assert (e.attachment_state, e.mechanism) == ("uncertain", "free_fall")
     assert e.release_interval == pytest.approx((lo - 3.0, hi - 3.0))
     late = predictor.predict(panel_request(lo + 0.5, lambda t: np.full_like(t, 2.0), LEVEL_EXTENT))
     assert late.event("panel").release_interval == pytest.approx((0.0, hi - lo - 0.5))
@@ -123,7 +134,7 @@ def test_tilted_panel_is_loose_with_prior_interval_minus_elapsed(predictor):
     pred = predictor.predict(req)
     assert pred.valid, pred.reason
     e = pred.event("panel")
-    assert (e.attachment_state, e.mechanism) == ("loose", "supported")
+    assert (e.attachment_state, e.mechanism) == ("loose", "free_fall")  # a future release
     a, b = predictor.prior.interval
     lo, hi = e.release_interval
     elapsed = 4.0 - onset
@@ -167,18 +178,15 @@ def test_falling_panel_is_free_fall(predictor):
 
 def test_panel_seen_last_below_any_hang_is_falling(predictor):
     """A stale track that last saw the panel in mid-air, lower than a support can hold it
-    (a sliver seen as it fell past the image), is answered falling however still the track
-    looks; a panel hanging from one edge is not."""
+    below the highest sample of its track (a sliver seen as it fell past the image), is
+    answered falling however still the track looks; a panel hanging from one edge is not.
+    (Where it was placed is not in the contract: a track of one sample has no hang to
+    compare with.)"""
     t_k = predictor.prior.level_interval[1] + 0.5  # a level, still panel is secure by now
-    placed = dataclasses.replace(PANEL, placed=(1.2, 0.0, 2.0))
-    times = np.array([t_k - 0.8])
-    mid_air = make_track("panel", times, [[1.2, 0.1, 1.1]], [0.04, 0.2, 0.08], [0.0, 0.0, 0.0])
-    e = predictor.predict(request(t_k, "ceiling", [mid_air], [placed])).event("panel")
-    assert (e.attachment_state, e.mechanism) == ("detached", "free_fall")
-    # Without a placed centre the track's highest sample is where it hung.
+    hung, last = t_k - 1.5, t_k - 0.8
     history = make_track(
         "panel",
-        [t_k - 1.5, t_k - 0.8],
+        [hung, last],
         [[1.2, 0.0, 2.0], [1.2, 0.1, 1.1]],
         [0.04, 0.2, 0.08],
         [0.0, 0.0, 0.0],
@@ -186,9 +194,12 @@ def test_panel_seen_last_below_any_hang_is_falling(predictor):
     e = predictor.predict(request(t_k, "ceiling", [history], [PANEL])).event("panel")
     assert (e.attachment_state, e.mechanism) == ("detached", "free_fall")
     # Hanging from one edge drops the centre by at most half the longest side: not falling.
-    hanging = make_track("panel", times, [[1.2, 0.1, 1.5]], TILTED_EXTENT, [0.0, 0.0, 0.0])
-    e = predictor.predict(request(t_k, "ceiling", [hanging], [placed])).event("panel")
-    assert (e.attachment_state, e.mechanism) == ("loose", "supported")
+    hanging = make_track(
+        "panel", [hung, last], [[1.2, 0.0, 2.0], [1.2, 0.1, 1.5]], TILTED_EXTENT, [0.0] * 3
+    )
+    e = predictor.predict(request(t_k, "ceiling", [hanging], [PANEL])).event("panel")
+    assert (e.attachment_state, e.mechanism) == ("loose", "free_fall")
+    assert e.release_interval is not None
 
 
 def test_resting_panel_is_rest(predictor):
@@ -222,8 +233,10 @@ def test_answers_do_not_depend_on_hidden_lifetimes(predictor):
         )
 
 
-def _static_stack_request(t_k=2.0):
-    case = next(c for c in registry.load_cases() if c.scenario == "stack")
+def _static_stack_request(t_k=2.0, case=None):
+    """Every object of a stack case tracked still where the case puts it."""
+    if case is None:
+        case = next(c for c in registry.load_cases() if c.scenario == "stack")
     scene = registry.scenario("stack").build_scene(case)
     p = case.params
     positions = {f"block{i}": pos for i, pos in enumerate(p["block_positions"])}
@@ -288,7 +301,6 @@ def test_same_request_same_answer(predictor):
     ("case", "reason"),
     [
         ("missing", "no track"),
-        ("never_seen", "never seen"),
         ("nan", "non-finite"),
         ("shape", "boxes"),
     ],
@@ -299,8 +311,6 @@ def test_unusable_requests_are_invalid(predictor, case, reason):
     inventory = req.inventory
     if case == "missing":
         tracks = (ball,)
-    elif case == "never_seen":
-        tracks = (make_track("block", [], np.zeros((0, 3)), [0.3] * 3, [0] * 3), ball)
     elif case == "nan":
         centroids = block.centroids.copy()
         centroids[-1, 0] = np.nan
@@ -327,7 +337,7 @@ def test_fallen_slab_lies_still(predictor):
     assert pred.valid, pred.reason
     assert np.abs(pred.event("slab").displacements[:, 1:]).max() < 0.03
     assert pred.event("slab").attachment_state == "grounded"  # nothing left to fall
-    centres, quats, _, _ = _poses([slab], centre[-1:], np.zeros((1, 3)), RolloutConfig())
+    centres, quats, _ = _poses([slab], centre[-1:], np.zeros((1, 3)), RolloutConfig())
     assert centres[0, 2] == pytest.approx(0.05)  # lying on its broad face, not stood up
     assert not np.allclose(quats[0], [1.0, 0.0, 0.0, 0.0])
 
@@ -346,7 +356,9 @@ def test_a_standing_slab_is_secure_not_grounded(predictor):
 def _lost_falling_box(t_k=2.5):
     """A block last seen at 1.0 s tumbling off a stack (0.2 m up, 1.5 m/s sideways, slower
     than ``land_speed`` down), out of view since."""
-    block = SceneObject("block", "block", 0.3, shape="box", size=(0.43, 0.16, 0.24), mass=0.3)
+    block = SceneObject(
+        "block", "block", 0.3, shape="box", size=(0.43, 0.16, 0.24), material="cardboard_box"
+    )
     times = np.arange(0.8, 1.0 + 1e-9, 0.05)
     v = np.array([0.0, -1.5, -0.3])
     path = np.array([1.0, 0.5, 0.2]) + (times - 1.0)[:, None] * v
@@ -372,14 +384,10 @@ def _toppling_slab():
     """Two dominoes toppling onto the floor and the ball that struck them, their tracks at
     ``t_k`` = 4 s replayed from a calibration trajectory: the second slab last seen 0.1 s
     before, 0.25 m up, its centroid swinging down and sideways at 2.8 m/s."""
-    slab = {"shape": "box", "size": (0.24, 0.1, 1.071), "mass": 14.14}
-    quat = {"placed_quat": (1.0, 0.0, 0.0, 0.0)}
-    slab0 = SceneObject("slab0", "slab0", 0.55, placed=(1.383, 1.312, 0.54), **slab, **quat)
-    slab1 = SceneObject("slab", "slab", 0.55, placed=(1.383, 0.633, 0.54), **slab, **quat)
-    ball = SceneObject(
-        "ball", "ball", 0.13, shape="sphere", size=(0.127,), placed=(1.383, 4.23, 0.127),
-        mass=25.8, **quat,
-    )  # fmt: skip
+    slab = {"shape": "box", "size": (0.24, 0.1, 1.071), "material": "wood"}
+    slab0 = SceneObject("slab0", "slab0", 0.55, **slab)
+    slab1 = SceneObject("slab", "slab", 0.55, **slab)
+    ball = SceneObject("ball", "ball", 0.13, shape="sphere", size=(0.127,), material="stone")
     tracks = [
         make_track(
             "slab",
@@ -442,47 +450,106 @@ def test_a_box_seen_falling_comes_to_rest_where_it_lands():
 
 def test_a_dropped_box_lies_on_its_largest_face_on_the_support_below():
     block = SceneObject("block", "block", 0.3, shape="box", size=(0.43, 0.16, 0.24))
-    centres, _, half, _ = _poses(
+    centres, _, half = _poses(
         [block], np.array([[1.0, 0.0, 0.7]]), np.zeros((1, 3)), RolloutConfig(), dropped=[True]
     )
     assert half[0, 2] == pytest.approx(0.08)
     assert centres[0, 2] == pytest.approx(0.08)  # on the floor, however far it was above
 
 
-def test_an_object_not_seen_yet_is_taken_at_its_placed_centre(predictor):
-    from dataclasses import replace
-
-    box = SceneObject("box", "box", 0.3, shape="box", size=(0.4, 0.4, 0.4))
-    ball = SceneObject("ball", "ball", 0.15, shape="sphere", size=(0.15,))
+def test_an_object_never_seen_is_answered_uncertain_without_a_disk(predictor):
+    # The contract gives no pose: an object never seen by t_k is answered uncertain with no
+    # motion, not rebuilt (the others' rollout is the one without it), and gets no disk.
+    box = SceneObject("box", "box", 0.3, shape="box", size=(0.4, 0.4, 0.4), material="wood")
+    ball = SceneObject("ball", "ball", 0.15, shape="sphere", size=(0.15,), material="stone")
     seen = make_track("box", [0.9, 1.0], [[1.0, 0.5, 0.2]] * 2, (0.4, 0.4, 0.4), (0, 0, 0))
-    unseen = make_track("ball", [], [], (np.nan,) * 3, (0, 0, 0))
-    blind = predictor.predict(request(1.0, "stack", [seen, unseen], [box, ball]))
-    assert not blind.valid and "never seen" in blind.reason
-    placed = replace(ball, placed=(3.0, 2.0, 0.15))
-    answer = predictor.predict(request(1.0, "stack", [seen, unseen], [box, placed]))
+    alone = predictor.predict(request(1.0, "stack", [seen], [box]))
+    for unseen in (
+        make_track("ball", [], [], (np.nan,) * 3, (0, 0, 0)),
+        make_track("ball", [1.5], [[0.5, 0.5, 0.15]], [0.3] * 3, (0, 0, 0)),  # seen later
+    ):
+        req = request(1.0, "stack", [seen, unseen], [box, ball])
+        answer = predictor.predict(req)
+        assert answer.valid, answer.reason
+        event = answer.event("ball")
+        assert (event.attachment_state, event.mechanism) == ("uncertain", "displacement")
+        assert event.description == UNSEEN_MOTION and event.hypotheses is None
+        np.testing.assert_array_equal(event.displacements[:, 1:], 0.0)
+        np.testing.assert_array_equal(answer.event("box").hypotheses, alone.event("box").hypotheses)
+        occupancy = predicted_occupancy(answer, req.tracks, req.inventory)
+        ball_radii = occupancy.radii[req.object_ids.index("ball")]
+        box_radii = occupancy.radii[req.object_ids.index("box")]
+        np.testing.assert_array_equal(ball_radii, 0.0)  # no disk ...
+        assert np.all(box_radii >= box.radius)  # ... while the box seen has its own
+    # The ceiling's panel likewise.
+    blind = panel_request(3.0, lambda t: np.full_like(t, 2.0), LEVEL_EXTENT)
+    empty = make_track("panel", [], [], (np.nan,) * 3, (0, 0, 0))
+    blind = dataclasses.replace(blind, tracks=Tracks(3.0, (empty,)))
+    answer = predictor.predict(blind)
     assert answer.valid, answer.reason
-    np.testing.assert_allclose(answer.event("ball").displacements[:, 1:], 0.0, atol=0.02)
+    event = answer.event("panel")
+    assert (event.attachment_state, event.description) == ("uncertain", UNSEEN_MOTION)
+    assert event.mechanism == "displacement"
+    np.testing.assert_array_equal(event.displacements[:, 1:], 0.0)
+    occupancy = predicted_occupancy(answer, blind.tracks, blind.inventory)
+    np.testing.assert_array_equal(occupancy.radii, 0.0)
 
 
-def test_placed_inventory_reads_the_initial_body_positions():
-    from pss_drake.scenarios.base import placed_inventory
+@pytest.mark.parametrize("scenario", ["stack", "dominoes", "ceiling"])
+def test_the_request_is_the_information_contract_only(scenario):
+    # A request reduces its inventory to ObjectKnowledge: nothing of the simulator (the
+    # scene's body names; a mass or a pose an object might carry) reaches a predictor.
+    case = next(c for c in registry.load_cases() if c.scenario == scenario)
+    objects = registry.scenario(scenario).build_scene(case).objects
+    assert {f.name for f in dataclasses.fields(ObjectKnowledge)} == {
+        "object_id",
+        "shape",
+        "size",
+        "radius",
+        "material",
+        "hazard",
+    }
+    assert all(o.material in MATERIALS for o in objects)  # every scene object has a class
+    req = request(2.0, scenario, [], objects)
+    assert all(type(o) is ObjectKnowledge for o in req.inventory)
+    assert req.object_ids == tuple(o.object_id for o in objects)
+    renamed = [dataclasses.replace(o, body=o.body + "_sim") for o in objects]
+    assert request(2.0, scenario, [], renamed).inventory == req.inventory
 
-    case = registry.case_by_id("stack_00")
-    scene = registry.scenario("stack").build_scene(case)
-    model = scene.spec.compile()
-    inventory = placed_inventory(model, scene.objects)
-    assert [o.object_id for o in inventory] == [o.object_id for o in scene.objects]
-    for obj in inventory:
-        assert obj.placed is not None and obj.placed[2] > 0.0
-    ball = next(o for o in inventory if o.object_id == "ball")
-    assert abs(ball.placed[2] - ball.size[0]) < 0.02, "the ball starts on the floor"
-    # And the nominal masses: the case's.
-    assert ball.mass == pytest.approx(case.params["ball_mass"])
-    blocks = [o.mass for o in inventory if o.object_id.startswith("block")]
-    np.testing.assert_allclose(blocks, case.params["block_masses"], rtol=1e-6)
+    @dataclasses.dataclass(frozen=True)
+    class SimulatorObject(SceneObject):
+        mass: float = 1.0
+        placed: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    rich = [SimulatorObject(**dataclasses.asdict(o), mass=9.0, placed=(1, 2, 3)) for o in objects]
+    inventory = request(2.0, scenario, [], rich).inventory
+    assert inventory == req.inventory
+    assert not any(hasattr(o, "mass") or hasattr(o, "placed") for o in inventory)
+    assert req.knowledge == SceneKnowledge.of(scenario, objects)
+    again = PredictionRequest.of(req.t_k, req.knowledge, req.frames, req.tracks)
+    assert again.inventory == req.inventory and again.scenario == scenario
+    with pytest.raises(ValueError, match="material"):
+        request(2.0, scenario, [], [dataclasses.replace(objects[0], material="jelly")])
 
 
-# -- objects at rest sleep until something touches them; the inventory's masses ---------------
+def test_answers_do_not_depend_on_hidden_masses_and_frictions(predictor):
+    # The case's masses and frictions are the simulator's: the inventory and the answer are
+    # the same whatever they are.
+    case = next(c for c in registry.load_cases() if c.scenario == "stack")
+    params = dict(case.params)
+    params["block_masses"] = [10.0 * m for m in params["block_masses"]]
+    params["target_mass"] *= 10.0
+    params["block_friction"] = 0.5 * params["block_friction"]
+    twin = dataclasses.replace(case, params=params)
+    stack = registry.scenario("stack")
+    assert stack.build_scene(case).objects == stack.build_scene(twin).objects
+    a, b = (predictor.predict(_static_stack_request(case=c)) for c in (case, twin))
+    assert a.valid and b.valid
+    for e in a.events:
+        np.testing.assert_array_equal(e.hypotheses, b.event(e.object_id).hypotheses)
+
+
+# -- objects at rest sleep until something touches them; the material classes' masses -------
 LOWER = SceneObject("lower", "lower", radius=0.26, shape="box", size=(0.3, 0.3, 0.3))
 UPPER = SceneObject("upper", "upper", radius=0.26, shape="box", size=(0.3, 0.3, 0.3))
 
@@ -538,33 +605,106 @@ def test_a_struck_stack_wakes_as_a_whole(predictor):
     assert {struck.event(i).attachment_state for i in ("lower", "upper", "ball")} == {"uncertain"}
 
 
-def test_the_inventory_masses_set_the_rollout(predictor):
-    req = _ball_into_block()
-    block, ball = req.inventory
+def _rollout_parameters(monkeypatch, req, cfg=None):
+    """The masses and sliding frictions (each (calls, n)) of the rebuilt bodies at every
+    reset of the rebuilt world while ``req`` is answered (the last ``n_hypotheses`` are the
+    hypotheses'), and the floor's friction."""
+    import mujoco
 
-    def pushed(block_mass):
-        inventory = (
-            dataclasses.replace(block, mass=block_mass),
-            dataclasses.replace(ball, mass=2.0),
-        )
-        answer = predictor.predict(dataclasses.replace(req, inventory=inventory))
+    cfg = cfg if cfg is not None else RolloutConfig()
+    seen = {"mass": [], "friction": [], "floor": []}
+    reset = mujoco.mj_resetData
+
+    def spy(model, data):
+        bodies = [model.body(o.object_id).id for o in req.inventory]
+        seen["mass"].append(model.body_mass[bodies].copy())
+        seen["friction"].append(model.geom_friction[model.body_geomadr[bodies], 0].copy())
+        seen["floor"].append(float(model.geom("floor").friction[0]))
+        reset(model, data)
+
+    monkeypatch.setattr(mujoco, "mj_resetData", spy)
+    answer = WorldModelPredictor(config=WorldModelConfig(rollout=cfg)).predict(req)
+    assert answer.valid, answer.reason
+    n = cfg.n_hypotheses
+    return np.array(seen["mass"][-n:]), np.array(seen["friction"][-n:]), set(seen["floor"])
+
+
+def test_the_material_classes_set_the_rollout_masses_and_frictions(monkeypatch):
+    req = _ball_into_block()
+    block, ball = (
+        dataclasses.replace(o, material=m)
+        for o, m in zip(req.inventory, ("cardboard_box", "stone"), strict=True)
+    )
+    req = dataclasses.replace(req, inventory=(block, ball))
+    cfg = RolloutConfig()
+    masses, frictions, floor = _rollout_parameters(monkeypatch, req, cfg)
+    # A shell's mass from its walls' areal density, a solid's from its density.
+    cardboard, stone = MATERIALS["cardboard_box"], MATERIALS["stone"]
+    assert mass_range(block, cfg) == pytest.approx(
+        (cardboard.density[0] * 0.54, cardboard.density[1] * 0.54)
+    )
+    ball_volume = 4.0 / 3.0 * np.pi * 0.15**3
+    assert mass_range(ball, cfg) == pytest.approx(
+        (stone.density[0] * ball_volume, stone.density[1] * ball_volume)
+    )
+    for i, obj in enumerate(req.inventory):
+        lo, hi = mass_range(obj, cfg)
+        assert np.all((lo <= masses[:, i]) & (masses[:, i] <= hi)), obj.object_id
+        lo, hi = friction_range(obj, cfg)
+        assert np.all((lo <= frictions[:, i]) & (frictions[:, i] <= hi)), obj.object_id
+        assert np.ptp(masses[1:, i]) > 0.0 and np.ptp(frictions[1:, i]) > 0.0  # drawn
+    # The first hypothesis at the middle of each range; the floor lets each own friction act.
+    np.testing.assert_allclose(
+        masses[0], [MATERIALS[o.material].nominal_mass(o.shape, o.size) for o in req.inventory]
+    )
+    np.testing.assert_allclose(
+        frictions[0], [np.mean(friction_range(o, cfg)) for o in (block, ball)]
+    )
+    assert floor == {cfg.floor_friction} and cfg.floor_friction < min(frictions.min(), 0.05)
+
+
+def test_an_object_of_no_known_material_takes_the_nominal_density_range(monkeypatch):
+    req = _ball_into_block()  # neither object has a material class
+    cfg = RolloutConfig()
+    block, ball = req.inventory
+    nominal = (cfg.box_density * 0.3**3, cfg.sphere_density * 4.0 / 3.0 * np.pi * 0.15**3)
+    for obj, m in zip((block, ball), nominal, strict=True):
+        lo, hi = mass_range(obj, cfg)
+        assert (lo, hi) == pytest.approx((m / cfg.unknown_mass_factor, m * cfg.unknown_mass_factor))
+        assert friction_range(obj, cfg) == cfg.friction
+    masses, frictions, _ = _rollout_parameters(monkeypatch, req, cfg)
+    np.testing.assert_allclose(masses[0], nominal)  # the geometric mean of the range
+    np.testing.assert_allclose(frictions[0], np.mean(cfg.friction))
+    for i, obj in enumerate(req.inventory):
+        lo, hi = mass_range(obj, cfg)
+        assert np.all((lo <= masses[:, i]) & (masses[:, i] <= hi))
+
+
+def test_the_material_class_decides_how_far_a_strike_pushes(predictor):
+    # The same ball into the same box: an empty cardboard box flies, a wooden block of the
+    # size (some thirty times heavier at the middle of the ranges) moves far less.
+    req = _ball_into_block()
+    _, ball = req.inventory
+
+    def pushed(material):
+        block = dataclasses.replace(req.inventory[0], material=material)
+        ball_of = dataclasses.replace(ball, material="stone")
+        answer = predictor.predict(dataclasses.replace(req, inventory=(block, ball_of)))
         assert answer.valid, answer.reason
         return -answer.event("block").displacements[-1, 1]
 
-    light, heavy = pushed(0.3), pushed(50.0)
-    assert light > 0.3 and heavy < 0.1 and light > 3 * heavy
-    bad = (dataclasses.replace(block, mass=-1.0), ball)
-    answer = predictor.predict(dataclasses.replace(req, inventory=bad))
-    assert not answer.valid and "mass" in answer.reason
+    light, heavy = pushed("cardboard_box"), pushed("wood")
+    assert light > 0.3 and light > 3 * heavy, (light, heavy)
 
 
 def _struck_stack_with_a_gap(t_k=1.0, gap=0.07):
     """A light 0.3 m box on a narrow base box, its centroid seen ``gap`` above where it rests
     (a partial view from below its top), and a heavy ball rolling into the base box along -x
     fast enough to knock it out from under the top box."""
-    base = SceneObject("base", "base", 0.3, shape="box", size=(0.3, 0.16, 0.3), mass=0.3)
-    top = SceneObject("top", "top", 0.3, shape="box", size=(0.3, 0.3, 0.3), mass=0.3)
-    ball = SceneObject("ball", "ball", 0.15, shape="sphere", size=(0.15,), mass=3.0)
+    box = {"shape": "box", "material": "cardboard_box"}
+    base = SceneObject("base", "base", 0.3, size=(0.3, 0.16, 0.3), **box)
+    top = SceneObject("top", "top", 0.3, size=(0.3, 0.3, 0.3), **box)
+    ball = SceneObject("ball", "ball", 0.15, shape="sphere", size=(0.15,), material="stone")
     times = np.arange(t_k - 0.5, t_k + 1e-9, 0.05)
     n = times.size
     v = np.array([-2.0, 0.0, 0.0])
@@ -596,40 +736,36 @@ def test_a_box_seen_above_its_support_wakes_and_falls_with_it(predictor):
     assert np.linalg.norm(alone.displacements[-1, 1:3]) < 0.1
 
 
-def test_an_object_where_it_was_placed_is_rebuilt_in_its_placed_pose():
-    yaw = -0.6
-    quat = (float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2)))
-    box = SceneObject(
-        "box",
-        "box",
-        0.3,
-        shape="box",
-        size=(0.42, 0.16, 0.24),
-        placed=(1.0, 0.5, 0.12),
-        placed_quat=quat,
-    )
+def test_a_seen_object_is_rebuilt_upright_at_yaw_0_at_its_tracked_centre():
+    # No orientation is measured and the layout is not in the contract: a box (however it was
+    # turned in the scene) is rebuilt upright at yaw 0 where it is tracked, set onto the floor
+    # if its bottom is within snap_tolerance of it.
+    box = SceneObject("box", "box", 0.3, shape="box", size=(0.42, 0.16, 0.24))
     cfg = RolloutConfig()
     still = np.zeros((1, 3))
-    # Seen at rest 5 cm above where it was placed (a partial view): at its placed pose.
-    centres, quats, half, _ = _poses([box], np.array([[1.01, 0.49, 0.17]]), still, cfg)
-    np.testing.assert_allclose(centres[0], box.placed)
-    np.testing.assert_allclose(quats[0], quat)
-    # Its world-axis half extents are the turned box's bounding box.
-    c, s = abs(np.cos(yaw)), abs(np.sin(yaw))
-    np.testing.assert_allclose(half[0], [0.21 * c + 0.08 * s, 0.21 * s + 0.08 * c, 0.12])
-    # Moved away, or moving, it is rebuilt upright at yaw 0 where it is tracked.
+    # Seen at rest 4 cm above where it stands (a partial view): set down, upright, yaw 0.
+    centres, quats, half = _poses([box], np.array([[1.01, 0.49, 0.16]]), still, cfg)
+    np.testing.assert_allclose(centres[0], [1.01, 0.49, 0.12])
+    np.testing.assert_allclose(quats[0], [1.0, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(half[0], [0.21, 0.08, 0.12])
+    # Elsewhere, or moving, likewise where it is tracked.
     for centre, velocity in (([1.4, 0.5, 0.12], still), ([1.01, 0.5, 0.12], [[0.3, 0, 0]])):
-        centres, quats, _, _ = _poses([box], np.array([centre]), np.array(velocity), cfg)
-        np.testing.assert_allclose(centres[0, :2], centre[:2])
+        centres, quats, _ = _poses([box], np.array([centre]), np.array(velocity), cfg)
+        np.testing.assert_allclose(centres[0], centre)
         np.testing.assert_allclose(quats[0], [1.0, 0.0, 0.0, 0.0])
+    # Seen 0.2 m too high, it is not set down (nothing says it rests).
+    centres, _, _ = _poses([box], np.array([[1.0, 0.5, 0.32]]), still, cfg)
+    assert centres[0, 2] == pytest.approx(0.32)
 
 
 def test_a_ball_out_of_view_rolls_through_its_lag_in_the_world():
     # Last seen 0.5 s ago, 0.5 m short of a block, rolling into it at 2 m/s: the forecast
     # carries it on 1 m, to the block's far side. The rollout starts it where it was seen
     # and rolls it through those 0.5 s, so it strikes the block, as it did.
-    block = SceneObject("block", "block", 0.26, shape="box", size=(0.3, 0.3, 0.3), mass=0.5)
-    ball = SceneObject("ball", "ball", radius=0.15, shape="sphere", size=(0.15,), mass=3.0)
+    block = SceneObject(
+        "block", "block", 0.26, shape="box", size=(0.3, 0.3, 0.3), material="cardboard_box"
+    )
+    ball = SceneObject("ball", "ball", 0.15, shape="sphere", size=(0.15,), material="stone")
     t_k, seen_at = 1.5, np.arange(0.5, 1.0 + 1e-9, 0.05)
     v = np.array([-2.0, 0.0, 0.0])
     tracks = [
@@ -640,7 +776,7 @@ def test_a_ball_out_of_view_rolls_through_its_lag_in_the_world():
     ]
     req = request(t_k, "dominoes", tracks, (block, ball))
     start, lag = _lagged_start(
-        _ages(req),
+        _ages(req, req.inventory),
         np.array([[0.0, 0.0, 0.15], [-0.5, 0.0, 0.15]]),  # where the forecast takes them
         np.array([[0.0, 0.0, 0.15], [0.5, 0.0, 0.15]]),  # their latest samples
         np.array([[0.0] * 3, v]),
@@ -659,8 +795,10 @@ def test_a_ball_out_of_view_rolls_through_its_lag_in_the_world():
 def _ball_started_inside_a_block():
     # A ball rolling at 0.3 m/s, its latest sample 0.15 m inside a box at rest (tracks are
     # sampled at different times and carried on, so rebuilt objects can start overlapping).
-    block = SceneObject("block", "block", 0.35, shape="box", size=(0.4, 0.4, 0.4), mass=0.6)
-    ball = SceneObject("ball", "ball", radius=0.15, shape="sphere", size=(0.15,), mass=0.7)
+    block = SceneObject(
+        "block", "block", 0.35, shape="box", size=(0.4, 0.4, 0.4), material="cardboard_box"
+    )
+    ball = SceneObject("ball", "ball", 0.15, shape="sphere", size=(0.15,), material="hollow_ball")
     t_k, times = 2.0, np.arange(1.5, 2.0 + 1e-9, 0.05)
     v = np.array([0.3, 0.0, 0.0])
     path = np.array([-0.2, 0.0, 0.15]) + (times - t_k)[:, None] * v
@@ -694,8 +832,12 @@ def test_the_world_model_gives_the_hypotheses_its_answer_is_the_mean_of():
     assert np.ptp(block[:, -1, 1]) > 0.01
 
 
-def test_the_first_hypothesis_is_the_unperturbed_one():
+def test_the_first_hypothesis_is_at_the_middle_of_the_ranges_as_measured(monkeypatch):
+    # Collapse every range to its middle and the perturbations to none: every hypothesis is
+    # then the first one of the real ranges (mass: the geometric mean; friction: the mean).
     req = _ball_into_block()
+    block = dataclasses.replace(req.inventory[0], material="cardboard_box")
+    req = dataclasses.replace(req, inventory=(block, req.inventory[1]))  # the ball: no class
 
     def hypotheses(**changes):
         rollout = dataclasses.replace(RolloutConfig(), **changes)
@@ -704,6 +846,19 @@ def test_the_first_hypothesis_is_the_unperturbed_one():
         return answer.event("block").hypotheses
 
     nominal = hypotheses()
-    exact = hypotheses(mass_log_sigma=0.0, speed_sigma=0.0, heading_sigma=0.0, friction=(0.6, 0.6))
-    np.testing.assert_allclose(nominal[0], exact[0])  # inventory masses, mid friction, as measured
+    cardboard = MATERIALS["cardboard_box"]
+    middle = dataclasses.replace(
+        cardboard,
+        density=(float(np.sqrt(np.prod(cardboard.density))),) * 2,
+        friction=(float(np.mean(cardboard.friction)),) * 2,
+    )
+    monkeypatch.setitem(MATERIALS, "cardboard_box", middle)
+    exact = hypotheses(
+        unknown_mass_factor=1.0,
+        friction=(float(np.mean(RolloutConfig().friction)),) * 2,
+        speed_sigma=0.0,
+        heading_sigma=0.0,
+    )
+    for h in range(len(exact)):
+        np.testing.assert_allclose(exact[h], nominal[0], atol=1e-6)
     assert not np.allclose(nominal[1:], nominal[0])  # the others perturbed

@@ -44,7 +44,7 @@ from pss_drake.calibration.index_set import (
 
 CALIBRATION_SCHEMA = "pss-drake-calibration"
 """The ``schema`` field of a calibration file."""
-CALIBRATION_VERSION = 7
+CALIBRATION_VERSION = 8
 """The version of the calibration file layout this code reads and writes. Files of other
 versions are refused with a message (``docs/experiments.md`` lists what each changed)."""
 JOINT = "joint"

@@ -26,7 +26,8 @@ from pss_drake.calibration.conformal import position_errors
 from pss_drake.calibration.index_set import EVENT_CLASSES, TIME_TOLERANCE, IndexSet, Region
 from pss_drake.calibration.occupancy import answer_classes
 from pss_drake.events import EventPrediction, ObjectEvent, ObjectTrack, Tracks
-from pss_drake.motion import ForecastError, MotionConfig, disk_nodes, forecast
+from pss_drake.knowledge import ObjectKnowledge
+from pss_drake.motion import ForecastError, MotionConfig, disk_nodes, forecast, never_seen
 from pss_drake.mujoco_world import INTEGRATION, geom_aabbs, subtree_geoms
 from pss_drake.predictors.base import PredictionRequest, Predictor
 from pss_drake.scenarios.base import SceneObject
@@ -74,7 +75,7 @@ def answers_to_json(
     change, without running the episode again (:func:`answers_from_json` reads it back)."""
     return json.dumps(
         {
-            "inventory": [asdict(o) for o in inventory],
+            "inventory": [asdict(ObjectKnowledge.of(o)) for o in inventory],
             "region": None if region is None else [float(v) for v in region],
             "records": [_record_dict(r) for r in records],
         }
@@ -83,11 +84,11 @@ def answers_to_json(
 
 def answers_from_json(
     text: str,
-) -> tuple[tuple[PredictionRecord, ...], tuple[SceneObject, ...], Region | None]:
+) -> tuple[tuple[PredictionRecord, ...], tuple[ObjectKnowledge, ...], Region | None]:
     """``(records, inventory, region)`` saved by :func:`answers_to_json`."""
     raw = json.loads(text)
     inventory = tuple(
-        SceneObject(**{k: tuple(v) if isinstance(v, list) else v for k, v in o.items()})
+        ObjectKnowledge(**{k: tuple(v) if isinstance(v, list) else v for k, v in o.items()})
         for o in raw["inventory"]
     )
     region = None if raw["region"] is None else tuple(float(v) for v in raw["region"])
@@ -236,7 +237,8 @@ def trajectory_errors(
     ``[0, *future_times]`` (the occupancy's nodes) and compared with the truth at
     ``t_k + s``: the planar distance of the mean from the true centre where the object is
     truly low (lowest point at or below ``config.low_height``), 0 where it is not, +inf where
-    it is low but the answer has no disk there or no answer was made at ``t_k``. An invalid
+    it is low but the answer has no disk there or no answer was made at ``t_k``; NaN (no
+    claim) for an object never seen by ``t_k``, which has no pose to forecast from. An invalid
     answer (or one the motion model cannot forecast) is the whole plane, which covers
     everything: 0. An index-set object the case lacks has nothing to cover (0). Entries past
     the horizon (or past the truth) are NaN. With ``region`` (the workspace,
@@ -284,6 +286,12 @@ def trajectory_errors(
             predicted, has_disk, np.swapaxes(true_xy, 0, 1), np.swapaxes(true_low, 0, 1)
         )
         errors[rows, o] = 0.0 if whole_plane else e
+        if record is not None and not whole_plane:
+            # An object never seen by t_k has no pose and no disk: nothing is claimed for it.
+            unseen = [
+                r for r, i in zip(rows, ids, strict=True) if never_seen(record.tracks.get(i), t_k)
+            ]
+            errors[unseen, o] = np.nan
         errors[:, o][:, ~present] = np.nan
     return errors
 

@@ -23,7 +23,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from pss_drake.events import EventPrediction, Tracks
-from pss_drake.scenarios.base import SceneObject
+from pss_drake.knowledge import ObjectKnowledge, SceneKnowledge
 
 SCENARIOS = ("ceiling", "stack", "dominoes")
 """Scenarios a predictor is asked about (the paper's three benchmark scenes)."""
@@ -35,15 +35,18 @@ class PredictionRequest:
 
     ``scenario``: one of :data:`SCENARIOS` (it selects the query);
     ``frames``: recent RGB frames, oldest first, each ``(time s, rgb (h, w, 3) uint8)``;
-    ``tracks``: the measured object motion; ``inventory``: the objects the predictor may be
-    told about (id, shape, size, radius ``r_j``).
+    ``tracks``: the measured object motion; ``inventory``: the objects of the scene as the
+    information contract gives them (:class:`~pss_drake.knowledge.ObjectKnowledge`: id,
+    shape, size, radius ``r_j``, material class). Scene objects given here are reduced to
+    that, so nothing else about them (the simulator's body, a mass, a pose) reaches a
+    predictor; :attr:`knowledge` is the whole contract.
     """
 
     t_k: float
     scenario: str
     frames: tuple[tuple[float, np.ndarray], ...]
     tracks: Tracks
-    inventory: tuple[SceneObject, ...]
+    inventory: tuple[ObjectKnowledge, ...]
 
     def __post_init__(self) -> None:
         if self.scenario not in SCENARIOS:
@@ -63,9 +66,24 @@ class PredictionRequest:
         times = [time for time, _ in self.frames]
         if any(b < a for a, b in zip(times, times[1:], strict=False)):
             raise ValueError(f"frames must be oldest first, got times {times}")
-        ids = [obj.object_id for obj in self.inventory]
-        if len(set(ids)) != len(ids):
-            raise ValueError(f"inventory ids must be unique, got {ids}")
+        knowledge = SceneKnowledge.of(self.scenario, self.inventory)  # checks the ids
+        object.__setattr__(self, "inventory", knowledge.objects)
+        object.__setattr__(self, "frames", tuple(self.frames))
+
+    @staticmethod
+    def of(
+        t_k: float,
+        knowledge: SceneKnowledge,
+        frames: Sequence[tuple[float, np.ndarray]],
+        tracks: Tracks,
+    ) -> PredictionRequest:
+        """The request at ``t_k`` from the contract, the recent frames and the tracks."""
+        return PredictionRequest(t_k, knowledge.scenario, tuple(frames), tracks, knowledge.objects)
+
+    @property
+    def knowledge(self) -> SceneKnowledge:
+        """Everything the predictor is told about the scene (the information contract)."""
+        return SceneKnowledge(self.scenario, self.inventory)
 
     @property
     def object_ids(self) -> tuple[str, ...]:

@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from pss_drake.events import ObjectTrack
+from pss_drake.events import DISPLACEMENT_DT, ObjectTrack
+from pss_drake.knowledge import ObjectKnowledge
 from pss_drake.predictors.base import PredictionRequest
-from pss_drake.scenarios.base import SceneObject
 
 SAME_TIME = 1e-9
 """Track samples up to this after ``t_k`` count as at ``t_k``, s."""
@@ -28,29 +28,35 @@ def samples(track: ObjectTrack, t_k: float) -> tuple[np.ndarray, np.ndarray]:
     return times[keep], centroids[keep]
 
 
+class Unseen(PredictionFailure):
+    """The object was never seen by ``t_k``: it has no pose (the contract gives none)."""
+
+
+UNSEEN_MOTION = "never seen: no pose, no disk until it is seen"
+
+
+def unseen_answer(object_id: str) -> dict:
+    """The answer for an object never seen by ``t_k``: ``uncertain``, no motion. The occupancy
+    draws no disk for an object without a measured centre and the calibration claims nothing
+    for it: where it is, nothing observed says (the scene's layout is not in the contract)."""
+    return {
+        "id": object_id,
+        "attachment_state": "uncertain",
+        "displacements": [[dt, 0.0, 0.0, 0.0] for dt in DISPLACEMENT_DT],
+        "motion": UNSEEN_MOTION,
+    }
+
+
 def observed(request: PredictionRequest, object_id: str) -> tuple[ObjectTrack, np.ndarray]:
-    """The object's track and its centre at ``t_k``, or a failure saying why not. An object
-    not seen yet with a placed centre in the inventory is there, at rest."""
+    """The object's track and its centre at ``t_k``, or a failure saying why not
+    (:class:`Unseen` for an object never seen by then)."""
     try:
         track = request.tracks.get(object_id)
     except KeyError:
         raise PredictionFailure(f"no track for {object_id}") from None
     times, centroids = samples(track, request.t_k)
-    obj = next((o for o in request.inventory if o.object_id == object_id), None)
-    if times.size == 0 and obj is not None and obj.placed is not None:
-        placed = np.array(obj.placed, dtype=float)
-        at_rest = ObjectTrack(
-            object_id,
-            np.array([request.t_k]),
-            placed[None],
-            half_extents(obj) * 2.0,
-            np.zeros(3),
-            False,
-            track.last_seen,
-        )
-        return at_rest, placed
     if times.size == 0:
-        raise PredictionFailure(f"{object_id} was never seen by t_k = {request.t_k}")
+        raise Unseen(f"{object_id} was never seen by t_k = {request.t_k}")
     centre = centroids[-1]
     if not np.all(np.isfinite(centre)):
         raise PredictionFailure(f"{object_id}: non-finite centroid {centre.tolist()}")
@@ -60,7 +66,7 @@ def observed(request: PredictionRequest, object_id: str) -> tuple[ObjectTrack, n
     return track, centre
 
 
-def half_extents(obj: SceneObject) -> np.ndarray:
+def half_extents(obj: ObjectKnowledge) -> np.ndarray:
     """Half extents (3,) of an inventory object's bounding box upright at yaw 0, m."""
     if obj.shape == "box" and len(obj.size) == 3:
         return 0.5 * np.asarray(obj.size, dtype=float)
@@ -72,7 +78,7 @@ def half_extents(obj: SceneObject) -> np.ndarray:
     )
 
 
-def volume(obj: SceneObject) -> float:
+def volume(obj: ObjectKnowledge) -> float:
     if obj.shape == "sphere":
         return 4.0 / 3.0 * np.pi * float(obj.size[0]) ** 3
     return float(np.prod(obj.size))

@@ -1,41 +1,41 @@
 """The world model's route scenes (stack, dominoes): a MuJoCo world rebuilt from the tracks and
 the inventory, rolled out under sampled hypotheses (:func:`rollout_answers`).
 
-A MuJoCo model is rebuilt from the inventory (boxes and spheres with
-their sizes and the inventory's nominal masses, or the volume times a nominal density per
-shape where it gives none). An object at rest within ``placed_tolerance`` of where the
-inventory placed it has not moved and starts in its placed pose (centre and orientation: the
-scene's layout, like its shapes). Any other starts at its tracked centroid, upright with yaw
-0 (the measured extent is a partial, world-axis spread, which cannot give the sign of a yaw,
-so none is estimated; a box too low to stand lies in the resting orientation that fits its
-centre's height). Objects that rest within ``snap_tolerance`` of the floor or of an object
-below are set onto it (tracking noise would otherwise start them interpenetrating or
-dropping). Objects at rest (tracked slower than ``rest_speed``, or not seen yet) start
+A MuJoCo model is rebuilt from the information contract (:mod:`pss_drake.knowledge`: boxes and
+spheres with their sizes and material classes; no mass, friction or pose). An object never seen
+by ``t_k`` has no pose: it is not rebuilt, and its answer says so
+(:func:`~pss_drake.predictors.observed.unseen_answer`). Every other starts at its tracked
+centroid, upright with yaw 0 (the measured extent is a partial, world-axis spread, which cannot
+give the sign of a yaw, so none is estimated; a box too low to stand lies in the resting
+orientation that fits its centre's height). Objects that rest within ``snap_tolerance`` of the
+floor or of an object below are set onto it (tracking noise would otherwise start them
+interpenetrating or dropping). Objects at rest (tracked slower than ``rest_speed``) start
 asleep, by touching group (in contact, or one above the other within ``stack_gap``), and a
-group keeps its pose until something awake touches it, then wakes as a whole (one MuJoCo
-sleep cycle): the rebuilt stack only approximates the real one, and left awake it sways by
-itself, which would make every standing stack "moving"; an object no rollout woke is answered
-``secure`` (``grounded`` if it lies on the floor with nothing left to fall, like a fallen
-slab: :attr:`RolloutConfig.grounded_height`), any other ``uncertain``. A box last seen
-moving more than ``motion.carry_on`` s before ``t_k`` is *lost*: its velocity is long past,
-so it is taken to have come to rest where the carry-on left it (which stops where a falling
-box lands: :attr:`~pss_drake.motion.MotionConfig.land_speed`), dropped onto the support
-below, and answered ``uncertain`` (:func:`_lost`; a sphere rolls on); so is a box seen
-falling at ``t_k``, where it lands (:func:`_landing`). Rebuilt objects that start inside
-each other are pushed apart (:func:`_separate`). The world is rolled out to ``t_k`` + 2.5 s
-from the tracked velocities (a sphere on the floor rolls without slipping) under
-``n_hypotheses`` hypotheses: the first unperturbed (the inventory's masses, the middle of
-the friction range, the measured speeds and headings), the others sampled (per-object mass
-factors, one friction coefficient, per-object speed and heading perturbations; the generator
-is seeded from ``t_k``, so the same request gets the same answer). Each object's answer is
-the mean displacement of its body at dt = 0.5 ... 2.5 s from where the forecast takes it to
-be at ``t_k`` (:func:`~pss_drake.motion.reference_centre`: a stale sample carried on at its
-measured planar velocity; the placed centre for an object rebuilt there), with the
-displacements of each hypothesis (``hypotheses``): the occupancy keeps their spread, which a
-mean alone does not carry (a strike that only some hypotheses show averages out). A moving
-object whose latest sample is older than ``t_k`` (pipeline lag, or out of view) is not
-started there: the rollout begins up to ``motion.carry_on`` s before ``t_k`` with it where
-it was seen, so that what it strikes in that time is struck (:func:`_lagged_start`).
+group keeps its pose until something awake touches it, then wakes as a whole (one MuJoCo sleep
+cycle): the rebuilt stack only approximates the real one, and left awake it sways by itself,
+which would make every standing stack "moving"; an object no rollout woke is answered
+``secure`` (``grounded`` if it lies on the floor with nothing left to fall, like a fallen slab:
+:attr:`RolloutConfig.grounded_height`), any other ``uncertain``. A box last seen moving more
+than ``motion.carry_on`` s before ``t_k`` is *lost*: its velocity is long past, so it is taken
+to have come to rest where the carry-on left it (which stops where a falling box lands:
+:attr:`~pss_drake.motion.MotionConfig.land_speed`), dropped onto the support below, and
+answered ``uncertain`` (:func:`_lost`; a sphere rolls on); so is a box seen falling at ``t_k``,
+where it lands (:func:`_landing`). Rebuilt objects that start inside each other are pushed
+apart (:func:`_separate`). The world is rolled out to ``t_k`` + 2.5 s from the tracked
+velocities (a sphere on the floor rolls without slipping) under ``n_hypotheses`` hypotheses:
+the first at the middle of each object's class-level ranges (the geometric mean of its mass
+range, the mean of its friction range: :func:`mass_range`, :func:`friction_range`) with the
+measured speeds and headings, the others sampled (per object a mass log-uniform and a friction
+uniform over its class's ranges, and speed and heading perturbations; the generator is seeded
+from ``t_k``, so the same request gets the same answer). Each object's answer is the mean
+displacement of its body at dt = 0.5 ... 2.5 s from where the forecast takes it to be at
+``t_k`` (:func:`~pss_drake.motion.reference_centre`: a stale sample carried on at its measured
+planar velocity), with the displacements of each hypothesis (``hypotheses``): the occupancy
+keeps their spread, which a mean alone does not carry (a strike that only some hypotheses show
+averages out). A moving object whose latest sample is older than ``t_k`` (pipeline lag, or out
+of view) is not started there: the rollout begins up to ``motion.carry_on`` s before ``t_k``
+with it where it was seen, so that what it strikes in that time is struck
+(:func:`_lagged_start`).
 """
 
 from __future__ import annotations
@@ -47,6 +47,7 @@ import mujoco
 import numpy as np
 
 from pss_drake.events import DISPLACEMENT_DT
+from pss_drake.knowledge import MATERIALS, ObjectKnowledge, volume
 from pss_drake.motion import (
     MotionConfig,
     landing_time,
@@ -60,9 +61,9 @@ from pss_drake.predictors.observed import (
     PredictionFailure,
     half_extents,
     observed,
-    volume,
+    samples,
+    unseen_answer,
 )
-from pss_drake.scenarios.base import SceneObject
 
 
 @dataclass(frozen=True)
@@ -75,13 +76,15 @@ class RolloutConfig:
     """Physics step, s (the route scenes' own)."""
     box_density: float = 300.0
     sphere_density: float = 1500.0
-    """Nominal densities, kg/m^3, for an object the inventory gives no mass of: light boxes
-    and slabs, denser balls. A poor guess where a light sphere rests on light boxes (the
-    stack's target is 1/50 of this), which is why the inventory's masses are used when given."""
-    mass_log_sigma: float = 0.4
-    """Per-object mass factor ``exp(N(0, this))`` about the nominal mass."""
+    """Nominal densities, kg/m^3, of an object of no known material class: light boxes and
+    slabs, denser balls."""
+    unknown_mass_factor: float = 2.2
+    """... whose mass ranges from the nominal over this to the nominal times this."""
     friction: tuple[float, float] = (0.3, 0.9)
-    """Sliding friction of every geom ~ U(range), per hypothesis."""
+    """Sliding friction ~ U(range) of an object of no known material class."""
+    floor_friction: float = 0.01
+    """The rebuilt floor's friction: MuJoCo takes the larger of a contact's two geoms', so an
+    object on the floor slides with its own (sampled) friction."""
     speed_sigma: float = 0.1
     """Per-object speed factor ``1 + N(0, this)``."""
     heading_sigma: float = np.radians(5.0)
@@ -91,17 +94,10 @@ class RolloutConfig:
     snap_speed: float = 0.2
     """... if it moves vertically slower than this, m/s."""
     rest_speed: float = 0.1
-    """An object tracked slower than this (or not seen yet, at its placed centre) is at rest:
-    it starts asleep (MuJoCo sleeping) and stays where it is until something awake touches
-    it, m/s. The rebuilt world only approximates the real one (upright at yaw 0 at partial-view
-    centroids), so a standing stack left awake in it may sway or topple by itself."""
-    placed_tolerance: float = 0.1
-    """An object at rest whose tracked centre at ``t_k`` is within this of where the inventory
-    placed it (:attr:`~pss_drake.scenarios.base.SceneObject.placed`, with ``placed_quat``) has
-    not moved: it is rebuilt at its placed pose, m. Its tracked centroid is biased by what the
-    camera sees of it (up to ~8 cm up, for the top box of a stack seen from below its top), and
-    its yaw cannot be measured from a world-axis extent (rebuilt upright at yaw 0, a stack
-    turned toward a ball would take the strike on its narrow end and not tip)."""
+    """An object tracked slower than this is at rest: it starts asleep (MuJoCo sleeping) and
+    stays where it is until something awake touches it, m/s. The rebuilt world only
+    approximates the real one (upright at yaw 0 at partial-view centroids), so a standing
+    stack left awake in it may sway or topple by itself."""
     grounded_height: float = 0.1
     """An object at rest on the floor whose centre is within this of its lowest resting
     height (a box on its largest face, or near it; a sphere on the floor) has nothing left
@@ -140,39 +136,20 @@ def _at_rest(velocities: np.ndarray, cfg: RolloutConfig) -> np.ndarray:
     return np.linalg.norm(velocities, axis=1) < cfg.rest_speed
 
 
-def _unmoved(
-    inventory: Sequence[SceneObject],
-    centres: np.ndarray,
-    velocities: np.ndarray,
-    cfg: RolloutConfig,
-) -> np.ndarray:
-    """Which objects are where the inventory placed them, at rest (n,) bool: at rest
-    (:func:`_at_rest`), centre within :attr:`RolloutConfig.placed_tolerance` of the placed
-    one, and the placed orientation known."""
-    out = _at_rest(velocities, cfg)
-    for i, obj in enumerate(inventory):
-        if obj.placed is None or obj.placed_quat is None:
-            out[i] = False
-            continue
-        near = np.linalg.norm(centres[i] - np.asarray(obj.placed, dtype=float))
-        out[i] &= near <= cfg.placed_tolerance
-    return out
-
-
 def _poses(
-    inventory: Sequence[SceneObject],
+    inventory: Sequence[ObjectKnowledge],
     centres: np.ndarray,
     velocities: np.ndarray,
     cfg: RolloutConfig,
     dropped: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Start centres (n, 3), orientations (n, 4) and world-axis half extents (n, 3) of the
-    rebuilt objects, and which of them start at their placed pose (n,) bool.
+    rebuilt objects.
 
-    An object that has not moved (:func:`_unmoved`) starts at its placed pose. A ``dropped``
-    box (n,) bool (:func:`_lost`, :func:`_landing`) lies on its largest face. Any other is
-    upright at yaw 0, except a box whose centre is too low to stand upright: it lies in the
-    resting orientation whose half height is closest to its centre's height. Then, lowest
+    A ``dropped`` box (n,) bool (:func:`_lost`, :func:`_landing`) lies on its largest face.
+    Any other is upright at yaw 0 (no orientation is measured), except a box whose centre is
+    too low to stand upright: it lies in the resting orientation whose half height is closest
+    to its centre's height. Then, lowest
     first, slow objects near a support (the floor, or the top of an object below whose
     footprint overlaps theirs) are set onto it, and dropped ones onto the highest support
     below them, however far.
@@ -182,18 +159,11 @@ def _poses(
     quats = np.tile(LYING_QUATS[0], (len(inventory), 1))
     half = local.copy()
     dropped = np.zeros(len(inventory), bool) if dropped is None else np.asarray(dropped, bool)
-    unmoved = _unmoved(inventory, out, velocities, cfg) & ~dropped
     for i, obj in enumerate(inventory):
         if dropped[i] and obj.shape == "box":
             k = int(np.argmin([local[i, axes[2]] for axes in LYING_AXES]))
             quats[i] = LYING_QUATS[k]
             half[i] = local[i, list(LYING_AXES[k])]
-        elif unmoved[i]:
-            out[i] = obj.placed
-            quats[i] = obj.placed_quat
-            rotation = np.zeros(9)
-            mujoco.mju_quat2Mat(rotation, quats[i])
-            half[i] = np.abs(rotation.reshape(3, 3)) @ local[i]  # its bounding box's
         elif obj.shape == "box" and out[i, 2] < local[i, 2] - cfg.snap_tolerance:
             k = int(np.argmin([abs(local[i, axes[2]] - out[i, 2]) for axes in LYING_AXES]))
             quats[i] = LYING_QUATS[k]
@@ -212,11 +182,11 @@ def _poses(
                 out[i, 2] = support + half[i, 2]
         out[i, 2] = max(out[i, 2], half[i, 2])  # never start inside the floor
         placed.append(int(i))
-    return out, quats, half, unmoved
+    return out, quats, half
 
 
 def _build_model(
-    inventory: Sequence[SceneObject], centres: np.ndarray, quats: np.ndarray, cfg: RolloutConfig
+    inventory: Sequence[ObjectKnowledge], centres: np.ndarray, quats: np.ndarray, cfg: RolloutConfig
 ) -> mujoco.MjModel:
     """The rebuilt world, each object at its start pose (``centres``, ``quats``), with
     sleeping enabled (:func:`_sleep_at_rest`)."""
@@ -225,7 +195,12 @@ def _build_model(
     spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
     spec.option.impratio = 100.0
     spec.option.enableflags |= mujoco.mjtEnableBit.mjENBL_SLEEP
-    spec.worldbody.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 0.05])
+    spec.worldbody.add_geom(
+        name="floor",
+        type=mujoco.mjtGeom.mjGEOM_PLANE,
+        size=[0, 0, 0.05],
+        friction=[cfg.floor_friction, 0.005, 0.0001],
+    )
     for i, obj in enumerate(inventory):
         half = half_extents(obj)
         body = spec.worldbody.add_body(
@@ -233,15 +208,31 @@ def _build_model(
         )
         body.add_freejoint()
         sphere = obj.shape == "sphere"
-        density = cfg.sphere_density if sphere else cfg.box_density
-        if obj.mass is not None and not (np.isfinite(obj.mass) and obj.mass > 0.0):
-            raise PredictionFailure(f"{obj.object_id}: the inventory's mass {obj.mass} is not > 0")
         body.add_geom(
             type=mujoco.mjtGeom.mjGEOM_SPHERE if sphere else mujoco.mjtGeom.mjGEOM_BOX,
             size=[half[0], 0.0, 0.0] if sphere else half.tolist(),
-            mass=obj.mass if obj.mass is not None else density * volume(obj),
+            mass=float(np.sqrt(np.prod(mass_range(obj, cfg)))),
         )
     return spec.compile()
+
+
+def mass_range(obj: ObjectKnowledge, cfg: RolloutConfig) -> tuple[float, float]:
+    """The range of masses (kg) the hypotheses draw ``obj``'s from: its material class's
+    (:data:`~pss_drake.knowledge.MATERIALS`), else a nominal density per shape over and times
+    :attr:`RolloutConfig.unknown_mass_factor`."""
+    material = MATERIALS.get(obj.material)
+    if material is not None:
+        return material.mass_range(obj.shape, obj.size)
+    density = cfg.sphere_density if obj.shape == "sphere" else cfg.box_density
+    nominal = density * volume(obj.shape, obj.size)
+    return (nominal / cfg.unknown_mass_factor, nominal * cfg.unknown_mass_factor)
+
+
+def friction_range(obj: ObjectKnowledge, cfg: RolloutConfig) -> tuple[float, float]:
+    """The range of ``obj``'s sliding friction: its material class's, else
+    :attr:`RolloutConfig.friction`."""
+    material = MATERIALS.get(obj.material)
+    return material.friction if material is not None else cfg.friction
 
 
 def _separate(
@@ -260,8 +251,8 @@ def _separate(
     apart, faster than anything was measured moving.
 
     ``give_way`` (n,) ranks who moves: of an overlapping pair the object of the higher rank
-    moves alone, two of one rank share the push, and two of rank 0 (objects rebuilt where the
-    scene placed them, whose layout does not overlap) are left to the solver. The floor never
+    moves alone, two of one rank share the push, and two of rank 0 or less are left to the
+    solver (the floor is rank -1: an object inside it is lifted). The floor never
     moves: an object inside it is lifted. Pushes repeat, at most
     :attr:`RolloutConfig.separation_passes` times, until no pair overlaps that much (an
     object pushed into another is pushed again)."""
@@ -279,7 +270,7 @@ def _separate(
             pair = [index.get(int(model.geom_bodyid[g])) for g in (contact.geom1, contact.geom2)]
             level = np.array([-1 if k is None else rank[k] for k in pair])
             if level.max() <= 0:
-                continue  # two placed objects (or one and the floor): the layout's own
+                continue  # nothing of rank > 0 to move
             share = (level == level.max()).astype(float)
             share /= share.sum()
             normal = np.asarray(contact.frame[:3], dtype=float)  # from geom1 toward geom2
@@ -370,16 +361,17 @@ def _link_sleeping_groups(
         data.tree_asleep[members] = np.roll(members, -1)
 
 
-def _ages(request: PredictionRequest) -> np.ndarray:
+def _ages(request: PredictionRequest, inventory: Sequence[ObjectKnowledge]) -> np.ndarray:
     """How much older than ``t_k`` each object's latest sample is (n,) s
     (:func:`~pss_drake.motion.sample_age`)."""
-    return np.array(
-        [sample_age(request.tracks.get(o.object_id), request.t_k) for o in request.inventory]
-    )
+    return np.array([sample_age(request.tracks.get(o.object_id), request.t_k) for o in inventory])
 
 
 def _lost(
-    inventory: Sequence[SceneObject], ages: np.ndarray, velocities: np.ndarray, cfg: RolloutConfig
+    inventory: Sequence[ObjectKnowledge],
+    ages: np.ndarray,
+    velocities: np.ndarray,
+    cfg: RolloutConfig,
 ) -> np.ndarray:
     """Which objects (n,) bool are boxes last seen (``ages``, :func:`_ages`) moving more
     than ``motion.carry_on`` s before ``t_k``: taken to have come to rest where the carry-on
@@ -393,7 +385,7 @@ def _lost(
 
 
 def _landing(
-    inventory: Sequence[SceneObject],
+    inventory: Sequence[ObjectKnowledge],
     latest: np.ndarray,
     velocities: np.ndarray,
     lost: np.ndarray,
@@ -422,7 +414,7 @@ def _landing(
 
 
 def _grounded(
-    inventory: Sequence[SceneObject], centres: np.ndarray, half: np.ndarray, cfg: RolloutConfig
+    inventory: Sequence[ObjectKnowledge], centres: np.ndarray, half: np.ndarray, cfg: RolloutConfig
 ) -> np.ndarray:
     """Which rebuilt objects (n,) bool rest on the floor within
     :attr:`RolloutConfig.grounded_height` of their lowest resting height
@@ -464,7 +456,29 @@ def _lagged_start(
 
 
 def rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dict]:
-    inventory = request.inventory
+    """Every inventory object's answer, in inventory order: objects never seen by ``t_k``
+    have no pose (:func:`~pss_drake.predictors.observed.unseen_answer`) and are not rebuilt;
+    the others are rolled out together (:func:`_rolled_out`)."""
+    unseen = set()
+    for obj in request.inventory:
+        try:
+            track = request.tracks.get(obj.object_id)
+        except KeyError:
+            raise PredictionFailure(f"no track for {obj.object_id}") from None
+        if samples(track, request.t_k)[0].size == 0:  # as observed() judges it
+            unseen.add(obj.object_id)
+    visible = tuple(o for o in request.inventory if o.object_id not in unseen)
+    answers = {a["id"]: a for a in _rolled_out(request, visible, cfg)}
+    return [
+        unseen_answer(o.object_id) if o.object_id in unseen else answers[o.object_id]
+        for o in request.inventory
+    ]
+
+
+def _rolled_out(
+    request: PredictionRequest, inventory: Sequence[ObjectKnowledge], cfg: RolloutConfig
+) -> list[dict]:
+    """The answers of the seen objects ``inventory``, rolled out together."""
     if not inventory:
         return []
     tracked = [observed(request, obj.object_id) for obj in inventory]
@@ -476,7 +490,7 @@ def rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dict
             for obj in inventory
         ]
     )
-    ages = _ages(request)
+    ages = _ages(request, inventory)
     lost = _lost(inventory, ages, velocities, cfg)
     latest = np.array([centre for _, centre in tracked], dtype=float)
     landing, landed = _landing(inventory, latest, velocities, lost, cfg)
@@ -485,23 +499,25 @@ def rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dict
     start, lag = _lagged_start(ages, seen, latest, velocities, cfg)
     start[landing, :2] = landed[landing, :2]
     dropped = lost | landing
-    centres, quats, half, unmoved = _poses(inventory, start, velocities, cfg, dropped=dropped)
+    centres, quats, half = _poses(inventory, start, velocities, cfg, dropped=dropped)
     # Answers are displacements from where the forecast starts each object (the tracked
-    # centre), but from the placed centre for one rebuilt there (its centroid's bias is no
-    # motion).
-    origin = np.where(unmoved[:, None], centres, seen)
+    # centre carried on to t_k).
+    origin = seen
     model = _build_model(inventory, centres, quats, cfg)
     data = mujoco.MjData(model)
     bodies = np.array([model.body(obj.object_id).id for obj in inventory])
     # Moving objects (carried on, started back along their velocities) give way to objects
-    # at rest, and those to objects rebuilt where the scene placed them.
-    rank = np.where(unmoved, 0, np.where(_at_rest(velocities, cfg), 1, 2))
+    # at rest.
+    rank = np.where(_at_rest(velocities, cfg), 1, 2)
     centres = _separate(model, data, bodies, rank, cfg)
     grounded = _grounded(inventory, centres, half, cfg)
     at_rest, groups = _sleep_at_rest(
         model, data, bodies, _at_rest(velocities, cfg), centres, half, cfg
     )
     mass0 = model.body_mass.copy()
+    log_mass = np.log(np.array([mass_range(o, cfg) for o in inventory]))  # (n, 2)
+    frictions = np.array([friction_range(o, cfg) for o in inventory])  # (n, 2)
+    geoms = np.array([model.body_geomadr[b] for b in bodies])
     inertia0 = model.body_inertia.copy()
     n = len(inventory)
     t_seed = int(round(abs(request.t_k) * 1000.0))
@@ -514,18 +530,19 @@ def rollout_answers(request: PredictionRequest, cfg: RolloutConfig) -> list[dict
     trees = model.body_treeid[bodies]
     woken = ~at_rest  # an object awake at some point of some rollout
     for h in range(cfg.n_hypotheses):
-        factor = np.exp(rng.normal(0.0, cfg.mass_log_sigma, size=n))
-        friction = rng.uniform(*cfg.friction)
+        mass = np.exp(rng.uniform(log_mass[:, 0], log_mass[:, 1]))
+        friction = rng.uniform(frictions[:, 0], frictions[:, 1])
         speed = 1.0 + rng.normal(0.0, cfg.speed_sigma, size=n)
         heading = rng.normal(0.0, cfg.heading_sigma, size=n)
         if h == 0:  # unperturbed; drawn all the same, so the others' draws stay
-            factor, friction = np.ones(n), 0.5 * sum(cfg.friction)
+            mass, friction = np.exp(log_mass.mean(axis=1)), frictions.mean(axis=1)
             speed, heading = np.ones(n), np.zeros(n)
         model.body_mass[:] = mass0
         model.body_inertia[:] = inertia0
-        model.body_mass[bodies] = mass0[bodies] * factor
+        factor = mass / mass0[bodies]
+        model.body_mass[bodies] = mass
         model.body_inertia[bodies] = inertia0[bodies] * factor[:, None]
-        model.geom_friction[:, 0] = friction
+        model.geom_friction[geoms, 0] = friction
         c, s = np.cos(heading), np.sin(heading)
         v = velocities.copy()
         v[:, 0] = c * velocities[:, 0] - s * velocities[:, 1]

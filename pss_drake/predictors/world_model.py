@@ -13,14 +13,14 @@ used.
 - off the floor but lower than any support can hold it (more than half its longest side
   below where it hung) -> ``detached`` / ``free_fall`` (seen last mid-fall);
 - high, hanging tilted from one support (vertical extent well beyond the panel's thickness,
-  or a drop of the centroid seen in the track history) -> ``loose`` / ``supported`` with a
+  or a drop of the centroid seen in the track history) -> ``loose`` / ``free_fall`` with a
   release interval: the fitted prior ``[a, b]`` of the time from the first release to the
   second (:class:`ReleasePrior`), minus the time since the tilt was first seen, clipped at 0
   (the history must show the panel level before the drop; a panel tilted over its whole
   history, at least its span ``T`` ago, gets ``[0, b - T]``; a single sample, ``[a, b]``);
 - high, level and not falling, while the episode is inside the prior's *level window*
   (:attr:`ReleasePrior.level_interval`: the fitted range of the absolute time of the fall,
-  ``[A, B]``) -> ``uncertain`` / ``supported`` with the release interval
+  ``[A, B]``) -> ``uncertain`` / ``free_fall`` with the release interval
   ``[max(0, A - t_k), B - t_k]``;
 - high, level and not falling after that window (or with a prior that has none) ->
   ``secure`` / ``supported``, no release.
@@ -36,9 +36,12 @@ scene) would need its own prior.
 *Stack / dominoes*: a MuJoCo world is rebuilt from the tracks and the inventory and rolled out
 under sampled hypotheses (:mod:`pss_drake.predictors.rollout`).
 
-Anything unusable (an object without a track, never seen, a NaN centroid or velocity, an
-unsupported shape, a simulation that diverges) gives an invalid prediction with a reason;
-``predict`` never raises.
+An object never seen by ``t_k`` has no pose (the contract, :mod:`pss_drake.knowledge`, gives
+none): it is answered ``uncertain`` with no motion
+(:func:`~pss_drake.predictors.observed.unseen_answer`), and the occupancy has no disk for it
+until it is seen. Anything else unusable (an object without a track, a NaN centroid or
+velocity, an unsupported shape, a simulation that diverges) gives an invalid prediction with a
+reason; ``predict`` never raises.
 
 The prior is package data (:mod:`pss_drake.predictors.release_prior`).
 """
@@ -50,11 +53,17 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pss_drake.events import EventPrediction, ObjectTrack, parse_prediction
+from pss_drake.knowledge import ObjectKnowledge
 from pss_drake.predictors.base import PredictionRequest
-from pss_drake.predictors.observed import PredictionFailure, observed, samples
+from pss_drake.predictors.observed import (
+    PredictionFailure,
+    Unseen,
+    observed,
+    samples,
+    unseen_answer,
+)
 from pss_drake.predictors.release_prior import ReleasePrior, load_prior
 from pss_drake.predictors.rollout import RolloutConfig, rollout_answers
-from pss_drake.scenarios.base import SceneObject
 
 SOURCE = "world_model"
 
@@ -80,9 +89,9 @@ class CeilingRules:
     plateau: float = 0.3
     """... after holding level for at least this long, s, ..."""
     hang_margin: float = 0.1
-    """A centre more than half the panel's longest side plus this below where it hung (its
-    placed centre, else the highest sample of its track) is below any pose a support can
-    hold it in: it is falling, m."""
+    """A centre more than half the panel's longest side plus this below where it hung (the
+    highest sample of its track) is below any pose a support can hold it in: it is falling,
+    m."""
     plateau_band: float = 0.02
     """... within this band, m; the onset is the first sample below the band. A panel
     swinging from one support (about +-0.06 m, period ~1.2 s) holds no such plateau, so its
@@ -127,9 +136,12 @@ class WorldModelPredictor:
         )
 
     # -- ceiling --------------------------------------------------------------------------
-    def _ceiling_answer(self, request: PredictionRequest, obj: SceneObject) -> dict:
+    def _ceiling_answer(self, request: PredictionRequest, obj: ObjectKnowledge) -> dict:
         rules = self.config.ceiling
-        track, centre = observed(request, obj.object_id)
+        try:
+            track, centre = observed(request, obj.object_id)
+        except Unseen:
+            return unseen_answer(obj.object_id)
         vz = float(track.velocity[2])
         speed = float(np.linalg.norm(track.velocity))
         answer = {"id": obj.object_id}
@@ -172,7 +184,7 @@ class WorldModelPredictor:
                 lo, hi = level
                 return answer | {
                     "attachment_state": "uncertain",
-                    "evolution": "supported",
+                    "evolution": "free_fall",
                     "release_interval_s": [max(0.0, lo - request.t_k), hi - request.t_k],
                     "motion": "level; a fixture like it falls within the fitted window",
                 }
@@ -196,25 +208,22 @@ class WorldModelPredictor:
             motion = "hanging from one support, onset unknown"
         return answer | {
             "attachment_state": "loose",
-            "evolution": "supported",
+            "evolution": "free_fall",
             "release_interval_s": interval,
             "motion": motion,
         }
 
 
 def _below_any_hang(
-    obj: SceneObject, track: ObjectTrack, centre: np.ndarray, t_k: float, rules: CeilingRules
+    obj: ObjectKnowledge, track: ObjectTrack, centre: np.ndarray, t_k: float, rules: CeilingRules
 ) -> bool:
     """Whether the fixture's centre is lower than any support can hold it: more than half its
-    longest side plus :attr:`CeilingRules.hang_margin` below where it hung (the placed
-    centre, else the highest sample of the track). Hanging from one edge drops the centre by
-    at most half the longest side; a centre below that, off the floor, is in the air (a
-    fixture seen last mid-fall, out of view since)."""
-    if obj.placed is not None:
-        hung = float(obj.placed[2])
-    else:
-        _, centroids = samples(track, t_k)
-        hung = float(np.max(centroids[:, 2]))
+    longest side plus :attr:`CeilingRules.hang_margin` below where it hung (the highest sample
+    of its track). Hanging from one edge drops the centre by at most half the longest side; a
+    centre below that, off the floor, is in the air (a fixture seen last mid-fall, out of view
+    since)."""
+    _, centroids = samples(track, t_k)
+    hung = float(np.max(centroids[:, 2]))
     longest = max(obj.size) if obj.shape == "box" and len(obj.size) == 3 else 0.0
     return float(centre[2]) < hung - 0.5 * longest - rules.hang_margin
 

@@ -120,8 +120,11 @@ def add_box(
     yaw: float = 0.0,
     friction: float = 1.0,
     material: str = "",
+    kind: str = "",
 ) -> SceneObject:
-    """Add a free box body ``name`` (full extents ``size``) and return its inventory entry."""
+    """Add a free box body ``name`` (full extents ``size``, its MJCF ``material`` for the
+    renderer) and return its inventory entry, of material class ``kind``
+    (:data:`pss_drake.knowledge.MATERIALS`)."""
     body = spec.worldbody.add_body(name=name, pos=list(pos), quat=yaw_quat(yaw))
     body.add_freejoint(name=name)
     body.add_geom(
@@ -132,7 +135,8 @@ def add_box(
         friction=[friction, *SPIN_FRICTION],
         material=material,
     )
-    return SceneObject(name, name, box_radius(size), shape="box", size=tuple(map(float, size)))
+    size = tuple(map(float, size))
+    return SceneObject(name, name, box_radius(size), shape="box", size=size, material=kind)
 
 
 def add_ball(
@@ -145,6 +149,7 @@ def add_ball(
     friction: float = 1.0,
     priority: int = 0,
     material: str = "",
+    kind: str = "",
 ) -> SceneObject:
     """Add a free solid sphere ``name`` and return its inventory entry. A geom with a higher
     ``priority`` imposes its own friction on its contacts (MuJoCo otherwise takes the larger
@@ -160,7 +165,9 @@ def add_ball(
         priority=priority,
         material=material,
     )
-    return SceneObject(name, name, float(radius), shape="sphere", size=(float(radius),))
+    return SceneObject(
+        name, name, float(radius), shape="sphere", size=(float(radius),), material=kind
+    )
 
 
 def rolling_qvel(direction: Sequence[float], speed: float, radius: float) -> list[float]:

@@ -18,8 +18,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import mujoco
@@ -123,7 +122,8 @@ class CaseSpec:
 
 @dataclass(frozen=True)
 class SceneObject:
-    """An object of the inventory: a body of the scene the predictor may know about.
+    """An object of the inventory: a body of the scene and what a predictor may be told of it
+    (:meth:`pss_drake.knowledge.SceneKnowledge.of` keeps all but ``body``).
 
     ``radius`` is its planar bounding radius ``r_j`` (m): the radius of the smallest disk
     about the body's origin that contains its footprint in any orientation.
@@ -137,16 +137,10 @@ class SceneObject:
     """``box``, ``sphere`` or ``cylinder`` (what a predictor may be told)."""
     size: tuple[float, ...] = ()
     """Full extents (box: x, y, z), or (radius,) for a sphere."""
-    placed: tuple[float, float, float] | None = None
-    """Where the object was placed when the scene began (the inventory's centre, m), or
-    None. A predictor may take an object it has not seen yet to be there, at rest."""
-    mass: float | None = None
-    """Nominal mass, kg, or None: what the inventory knows of the object (an empty cardboard
-    box, a stone ball), a static property like its shape and size, not hidden state."""
-    placed_quat: tuple[float, float, float, float] | None = None
-    """How the object was turned when the scene began, (w, x, y, z), with :attr:`placed`: the
-    layout the scene was set up with, not hidden state. A predictor may rebuild an object it
-    sees where it was placed, at rest, in this orientation."""
+    material: str = ""
+    """Material class (a key of :data:`pss_drake.knowledge.MATERIALS`, or empty): what a camera
+    can tell of what it is made of. Masses, frictions and poses are the simulator's, never the
+    predictor's (:class:`pss_drake.knowledge.SceneKnowledge`)."""
 
 
 @dataclass
@@ -181,22 +175,3 @@ class ScenarioScene:
             adr = model.jnt_dofadr[joints[0]]
             qvel[adr : adr + 6] = velocity
         return qvel
-
-
-def placed_inventory(
-    model: mujoco.MjModel, objects: Sequence[SceneObject]
-) -> tuple[SceneObject, ...]:
-    """The inventory as the scene begins: every object's ``placed`` centre and
-    ``placed_quat`` (its body's pose in the model's initial configuration, ``qpos0``) and its
-    nominal ``mass`` (the body's)."""
-    data = mujoco.MjData(model)
-    mujoco.mj_kinematics(model, data)
-    return tuple(
-        replace(
-            o,
-            placed=tuple(float(v) for v in data.xpos[model.body(o.body).id]),
-            placed_quat=tuple(float(v) for v in data.xquat[model.body(o.body).id]),
-            mass=float(model.body_mass[model.body(o.body).id]),
-        )
-        for o in objects
-    )

@@ -336,6 +336,7 @@ def build_scene(case: CaseSpec, config: CeilingConfig = DEFAULT_CONFIG) -> Scena
         hazard=True,
         shape="box",
         size=tuple(config.panel_size),
+        material="ceiling_tile",
     )
     return ScenarioScene(
         spec=spec, objects=(obj,), fixed_obstacles=FIXED_OBSTACLES, process=process

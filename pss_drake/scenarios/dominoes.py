@@ -173,6 +173,7 @@ def build_scene(case: CaseSpec) -> ScenarioScene:
             mass=p["slab_mass"],
             friction=p["slab_friction"],
             material="wood" if i % 2 == 0 else "wood_dark",
+            kind="wood",
         )
         for i, pos in enumerate(p["slab_positions"])
     ]
@@ -185,6 +186,7 @@ def build_scene(case: CaseSpec) -> ScenarioScene:
             mass=p["ball_mass"],
             friction=p["ball_friction"],
             material="stone",
+            kind="stone",
         )
     )
     return ScenarioScene(

@@ -245,6 +245,7 @@ def build_scene(case: CaseSpec) -> ScenarioScene:
                 yaw=p["block_yaw"],
                 friction=p["block_friction"],
                 material="cardboard" if i % 2 == 0 else "cardboard_dark",
+                kind="cardboard_box",
             )
         )
     objects.append(
@@ -256,6 +257,7 @@ def build_scene(case: CaseSpec) -> ScenarioScene:
             mass=p["target_mass"],
             friction=p["target_friction"],
             material="target",
+            kind="hollow_ball",
         )
     )
     objects.append(
@@ -268,6 +270,7 @@ def build_scene(case: CaseSpec) -> ScenarioScene:
             friction=p["ball_friction"],
             priority=1,
             material="ball",
+            kind="hollow_ball",
         )
     )
     return ScenarioScene(
