@@ -47,6 +47,7 @@ bench: $(VENV)/.installed assets
 	$(VENV)/bin/pss-drake bench filter
 	$(VENV)/bin/pss-drake bench startup
 	$(VENV)/bin/pss-drake bench parser
+	MUJOCO_GL=egl $(VENV)/bin/pss-drake bench tracking
 
 clean:
 	rm -rf $(VENV) out build *.egg-info .pytest_cache .ruff_cache

@@ -13,6 +13,13 @@ from pss_drake.camera import CAMERA_PERIOD, CameraConfig, MujocoRgbdRenderer, Rg
 from pss_drake.events import ObjectTrack, Tracks
 from pss_drake.mujoco_world import INTEGRATION
 from pss_drake.scenarios.base import SceneObject
+from pss_drake.segmentation import (
+    Appearance,
+    SegmentationConfig,
+    StaticMap,
+    object_models,
+    perceive,
+)
 from pss_drake.tracking import TrackerConfig, initial_tracks, shape_priors, track
 
 
@@ -69,6 +76,14 @@ class RgbdCamera(LeafSystem):
         state.get_mutable_abstract_state(self._frame).set_value(frame)
 
 
+PERCEIVED = "perceived"
+"""Masks perceived from the frame's RGB and depth (:mod:`pss_drake.segmentation`)."""
+SIMULATOR = "simulator"
+"""The renderer's exact labels (the frame's ``segmentation``): for tests that measure the
+tracker itself; no method sees them."""
+LABELS = (PERCEIVED, SIMULATOR)
+
+
 class ObjectTracker(LeafSystem):
     """Per object of the inventory: measured centroid, extent and velocity from RGB-D frames.
 
@@ -79,6 +94,11 @@ class ObjectTracker(LeafSystem):
     measures the frame rendered one period earlier (tracks lag by one frame, their times
     say which).
 
+    The object masks are perceived from the frame's RGB and depth by default
+    (:func:`pss_drake.segmentation.perceive`, given the previous tracks and what each object
+    looked like, a second abstract state); ``labels="simulator"`` measures the renderer's
+    exact labels instead, for tests that measure the tracker.
+
     .. pydrake_system::
 
         name: ObjectTracker
@@ -87,36 +107,75 @@ class ObjectTracker(LeafSystem):
         output_ports:
         - tracks
 
-    - ``rgbd``: :class:`~pss_drake.camera.RgbdFrame` whose segmentation indexes ``objects``.
+    - ``rgbd``: :class:`~pss_drake.camera.RgbdFrame` of the camera seeing ``objects``.
     - ``tracks``: :class:`~pss_drake.events.Tracks`, one track per object in inventory
       order (a missed detection keeps the last track with ``seen`` False).
+
+    Args:
+        objects: the inventory.
+        labels: ``"perceived"`` (:data:`PERCEIVED`) or ``"simulator"`` (:data:`SIMULATOR`).
+        static_map: the room's fixed structure the perceived segmentation leaves out
+            (:meth:`~pss_drake.segmentation.StaticMap.from_model`); None: no map.
+        config: the tracker's settings.
+        segmentation_config: the perceived segmentation's settings.
+        period, offset: the update's period and phase, s.
     """
 
     def __init__(
         self,
         *,
         objects: Sequence[SceneObject],
+        labels: str = PERCEIVED,
+        static_map: StaticMap | None = None,
         config: TrackerConfig | None = None,
+        segmentation_config: SegmentationConfig | None = None,
         period: float = CAMERA_PERIOD,
         offset: float = 0.0,
     ) -> None:
         super().__init__()
+        if labels not in LABELS:
+            raise ValueError(f"ObjectTracker: labels must be one of {LABELS}, got {labels!r}")
+        self._labels = labels
         self._config = config or TrackerConfig()
+        self._segmentation_config = segmentation_config or SegmentationConfig()
+        self._static_map = static_map
         self._priors = shape_priors(objects)
+        self._models = object_models(objects)
         self._rgbd = self.DeclareAbstractInputPort("rgbd", AbstractValue.Make(RgbdFrame.empty()))
         self._tracks = self.DeclareAbstractState(
             AbstractValue.Make(initial_tracks([o.object_id for o in objects]))
+        )
+        self._appearance = self.DeclareAbstractState(
+            AbstractValue.Make(Appearance.initial(len(self._models)))
         )
         self.DeclareStateOutputPort("tracks", self._tracks)
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, offset, self._update)
         self.DeclareForcedUnrestrictedUpdateEvent(self._update)
 
+    @property
+    def labels(self) -> str:
+        """Which masks the tracker measures (:data:`LABELS`)."""
+        return self._labels
+
     def _update(self, context: Context, state: State) -> None:
         tracks = context.get_abstract_state(self._tracks).get_value()
         frame: RgbdFrame = self._rgbd.Eval(context)
-        state.get_mutable_abstract_state(self._tracks).set_value(
-            track(tracks, frame, self._priors, self._config)
-        )
+        if self._labels == SIMULATOR:
+            tracks = track(tracks, frame, self._priors, self._config)
+        else:
+            appearance = context.get_abstract_state(self._appearance).get_value()
+            tracks, appearance, _ = perceive(
+                tracks,
+                appearance,
+                frame,
+                self._models,
+                self._priors,
+                self._static_map,
+                self._segmentation_config,
+                self._config,
+            )
+            state.get_mutable_abstract_state(self._appearance).set_value(appearance)
+        state.get_mutable_abstract_state(self._tracks).set_value(tracks)
 
 
 class PrivilegedTracks(LeafSystem):

@@ -1,5 +1,5 @@
-"""``pss-drake bench locomotion|filter|startup|parser|resume``: benchmarks that print figures
-(medians, ratios, counts)."""
+"""``pss-drake bench locomotion|filter|startup|parser|resume|tracking``: benchmarks that print
+figures (medians, ratios, counts)."""
 
 from __future__ import annotations
 
@@ -49,6 +49,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     resume.add_argument("--cycles", type=positive_int, default=20)
     resume.add_argument("--seed", type=non_negative_int, default=0)
     resume.add_argument("--out", type=Path, required=True, help="a fresh results folder")
+    tracking = _bench(
+        sub,
+        "tracking",
+        "the tracker on masks perceived from RGB-D against the simulator's labels, per scenario",
+    )
+    tracking.add_argument(
+        "--cases", type=positive_int, default=10, help="committed cases per scenario (first N)"
+    )
 
 
 def main(args: argparse.Namespace) -> int:
@@ -58,8 +66,36 @@ def main(args: argparse.Namespace) -> int:
         "startup": _startup,
         "parser": _parser,
         "resume": _resume,
+        "tracking": _tracking,
     }
     return benches[args.bench](args)
+
+
+def _tracking(args: argparse.Namespace) -> int:
+    from pss_drake.diagrams.bench_tracking import run
+
+    result = run(args.cases, progress=not args.json)
+    lines = [
+        f"tracker on perceived masks vs the simulator's labels, {len(result['cases'])} cases"
+        " (scripted walks, 20 Hz)",
+        f"{'scenario':9} {'labels':9} {'err med':>8} {'err p95':>8} {'seen':>5} {'switch':>6}"
+        f" {'wrong':>6} {'IoU med':>7} {'IoU p10':>7} {'ms med':>6} {'ms p95':>6}",
+    ]
+    for scenario, by_labels in result["scenarios"].items():
+        for labels, f in by_labels.items():
+            ms = (
+                f"{f['segment_ms_median']:6.2f} {f['segment_ms_p95']:6.2f}"
+                if np.isfinite(f["segment_ms_median"])
+                else f"{'-':>6} {'-':>6}"
+            )
+            lines.append(
+                f"{scenario:9} {labels:9} {f['error_median_m']:8.3f} {f['error_p95_m']:8.3f}"
+                f" {f['seen']:5.2f} {f['switches']:6d} {f['wrong']:6.3f}"
+                f" {f['iou_median']:7.3f} {f['iou_p10']:7.3f} {ms}"
+            )
+    lines.append("errors in m; seen: fraction of visible object-frames that updated the track")
+    emit(args, result, "\n".join(lines))
+    return 0
 
 
 def _parser(args: argparse.Namespace) -> int:
