@@ -44,7 +44,7 @@ def _ceiling_answer(a: float, b: float) -> str:
     event = {
         "id": "panel",
         "attachment_state": "loose",
-        "evolution": "supported",
+        "evolution": "free_fall",
         "release_interval_s": [a, b],
         "motion": "swings",
     }
@@ -191,3 +191,28 @@ def test_requests_are_validated():
     with pytest.raises(ValueError, match="oldest first"):
         frames = ((2.0, request.frames[0][1]), (1.0, request.frames[0][1]))
         PredictionRequest(2.0, "stack", frames, request.tracks, request.inventory)
+
+
+def test_select_replays_one_episode_of_a_shared_log_from_its_last_run():
+    a = {"episode": "ceiling_00_p0", "method": "pss"}
+    b = {"episode": "ceiling_01_p0", "method": "pss"}
+    records = [
+        ResponseRecord(1.0, "ceiling", ("x", _ceiling_answer(5.0, 6.0)), extra=a),
+        ResponseRecord(1.0, "ceiling", ("x", _ceiling_answer(7.0, 8.0)), extra=b),
+        ResponseRecord(2.0, "ceiling", ("x", _ceiling_answer(5.0, 6.0)), extra=a),
+        # The episode again (a resumed benchmark): only this last run is replayed.
+        ResponseRecord(1.0, "ceiling", ("x", _ceiling_answer(1.0, 2.0)), extra=a),
+        ResponseRecord(2.0, "ceiling", ("x", _ceiling_answer(3.0, 4.0)), extra=a),
+        ResponseRecord(3.0, "ceiling", ("x", _ceiling_answer(4.0, 5.0)), extra=a),
+    ]
+    replay = ReplayPredictor(records, select=a)
+    intervals = [
+        replay.predict(_request("ceiling", t)).event("panel").release_interval for t in (1, 2, 3)
+    ]
+    assert intervals == [(1.0, 2.0), (3.0, 4.0), (4.0, 5.0)] and replay.remaining == 0
+    other = ReplayPredictor(records, select=b)
+    assert other.remaining == 1
+    assert "episode ceiling_01_p0" in other.predict(_request("ceiling", 9.0)).reason
+    # A log without the selected keys (one episode's) is replayed whole.
+    untagged = [ResponseRecord(r.t_k, r.scenario, r.responses) for r in records[3:]]
+    assert ReplayPredictor(untagged, select=a).remaining == 3

@@ -1,15 +1,5 @@
-"""The ``vlm`` backend end to end with a tiny random-weight Qwen3.5 checkpoint built here.
-
-The checkpoint (no hub access) is a ``Qwen3_5ForConditionalGeneration`` with a 2-layer,
-32-wide text model (one linear-attention and one full-attention layer) and a 1-block vision
-tower, a byte-level BPE tokenizer with the Qwen special tokens, a Qwen2-VL image processor
-(16 px patches, merge 2) and a Qwen-style chat template honouring ``enable_thinking``.
-
-transformers 5 builds Qwen-VL processors only with torchvision (their video processor needs
-it), which this environment lacks; the checkpoint therefore names an image-only subclass of
-the real ``Qwen3VLProcessor`` (same text/image code, no video processor), registered with
-``AutoProcessor`` so that ``VlmPredictor`` loads it through the ordinary local path.
-"""
+"""The ``vlm`` backend end to end with a tiny random-weight Qwen3.5 checkpoint built here
+(:mod:`tiny_vlm`), offline."""
 
 from __future__ import annotations
 
@@ -27,8 +17,10 @@ from pss_drake.predictors import (
     ReplayPredictor,
     ResponseLog,
     VlmPredictor,
+    parse_answer,
 )
 from pss_drake.predictors.prompts import (
+    CEILING_EXAMPLE,
     CEILING_FRAMES,
     CEILING_PAST_SAMPLES,
     CHAT_TEMPLATE_KWARGS,
@@ -43,33 +35,8 @@ from pss_drake.scenarios.base import SceneObject
 torch = pytest.importorskip("torch")
 transformers = pytest.importorskip("transformers")
 
-SPECIAL_TOKENS = (
-    "<|endoftext|>",
-    "<|im_start|>",
-    "<|im_end|>",
-    "<|vision_start|>",
-    "<|vision_end|>",
-    "<|image_pad|>",
-    "<|video_pad|>",
-    "<think>",
-    "</think>",
-)
-CHAT_TEMPLATE = r"""
-{%- for message in messages %}
-{{- '<|im_start|>' + message.role + '\n' }}
-{%- if message.content is string %}{{- message.content }}
-{%- else %}{%- for item in message.content %}
-{%- if item.type == 'image' %}{{- '<|vision_start|><|image_pad|><|vision_end|>' }}
-{%- elif item.type == 'text' %}{{- item.text }}{%- endif %}
-{%- endfor %}{%- endif %}
-{{- '<|im_end|>\n' }}
-{%- endfor %}
-{%- if add_generation_prompt %}{{- '<|im_start|>assistant\n' }}
-{%- if enable_thinking is defined and enable_thinking is false %}
-{{- '<think>\n\n</think>\n\n' }}
-{%- endif %}
-{%- endif %}
-""".strip()
+from tiny_vlm import build_checkpoint  # noqa: E402
+
 FRAME_SHAPE = (32, 48, 3)
 """Tiny frames: one merged image token each at 16 px patches, merge 2."""
 
@@ -82,9 +49,9 @@ ROUTE_OBJECTS = (
 CEILING_ANSWER = {
     "id": "panel",
     "attachment_state": "loose",
-    "evolution": "supported",
+    "evolution": "free_fall",
     "release_interval_s": [1.5, 3.0],
-    "motion": "hangs from one support, swinging",
+    "motion": "hangs from one support, swinging; drops within seconds",
 }
 ROUTE_ANSWER = [
     {
@@ -125,94 +92,10 @@ def _request(scenario: str, t_k: float = 3.0, n_frames: int = 20) -> PredictionR
     return PredictionRequest(t_k, scenario, frames, tracks, inventory)
 
 
-class PssTestImageOnlyQwen3VLProcessor(transformers.Qwen3VLProcessor):
-    """The real Qwen3-VL processor without its video processor (which needs torchvision)."""
-
-    def __init__(self, image_processor=None, tokenizer=None, chat_template=None, **kwargs):
-        super().__init__(image_processor, tokenizer, None, chat_template=chat_template, **kwargs)
-
-
-class _RegistrationKey(transformers.PreTrainedConfig):
-    model_type = "pss_test_image_only_qwen_vl"
-
-
-def _build_tokenizer():
-    from tokenizers import Tokenizer, decoders, models, pre_tokenizers
-
-    alphabet = sorted(pre_tokenizers.ByteLevel.alphabet())
-    backend = Tokenizer(models.BPE(vocab={c: i for i, c in enumerate(alphabet)}, merges=[]))
-    backend.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
-    backend.decoder = decoders.ByteLevel()
-    backend.add_special_tokens(list(SPECIAL_TOKENS))
-    return transformers.PreTrainedTokenizerFast(
-        tokenizer_object=backend, eos_token="<|im_end|>", pad_token="<|endoftext|>"
-    )
-
-
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     """A tiny random-weight Qwen3.5 image-text-to-text checkpoint directory."""
-    from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import (
-        Qwen2VLImageProcessorPil,
-    )
-
-    transformers.AutoProcessor.register(
-        _RegistrationKey, PssTestImageOnlyQwen3VLProcessor, exist_ok=True
-    )
-    path = tmp_path_factory.mktemp("tiny_qwen3_5_vl")
-    tokenizer = _build_tokenizer()
-    ids = {token: tokenizer.convert_tokens_to_ids(token) for token in SPECIAL_TOKENS}
-    image_processor = Qwen2VLImageProcessorPil(
-        patch_size=16, temporal_patch_size=2, merge_size=2, min_pixels=32 * 32, max_pixels=64 * 64
-    )
-    processor = PssTestImageOnlyQwen3VLProcessor(
-        image_processor=image_processor, tokenizer=tokenizer, chat_template=CHAT_TEMPLATE
-    )
-    processor.save_pretrained(path)
-    config = transformers.Qwen3_5Config(
-        text_config={
-            "vocab_size": len(tokenizer),
-            "hidden_size": 32,
-            "intermediate_size": 64,
-            "num_hidden_layers": 2,
-            "layer_types": ["linear_attention", "full_attention"],
-            "num_attention_heads": 2,
-            "num_key_value_heads": 1,
-            "head_dim": 16,
-            "linear_key_head_dim": 8,
-            "linear_value_head_dim": 8,
-            "linear_num_key_heads": 2,
-            "linear_num_value_heads": 2,
-            "rope_parameters": {
-                "rope_type": "default",
-                "rope_theta": 10000.0,
-                "mrope_section": [2, 1, 1],
-                "mrope_interleaved": True,
-                "partial_rotary_factor": 0.5,
-            },
-            "eos_token_id": ids["<|im_end|>"],
-            "pad_token_id": ids["<|endoftext|>"],
-        },
-        vision_config={
-            "depth": 1,
-            "hidden_size": 32,
-            "intermediate_size": 64,
-            "num_heads": 2,
-            "patch_size": 16,
-            "temporal_patch_size": 2,
-            "spatial_merge_size": 2,
-            "out_hidden_size": 32,
-            "num_position_embeddings": 64,
-        },
-        image_token_id=ids["<|image_pad|>"],
-        video_token_id=ids["<|video_pad|>"],
-        vision_start_token_id=ids["<|vision_start|>"],
-        vision_end_token_id=ids["<|vision_end|>"],
-    )
-    torch.manual_seed(0)
-    model = transformers.AutoModelForImageTextToText.from_config(config)
-    model.save_pretrained(path)
-    return path
+    return build_checkpoint(tmp_path_factory.mktemp("tiny_qwen3_5_vl"))
 
 
 def _fake_generate(tokenizer, answers, calls):
@@ -319,7 +202,7 @@ def test_known_ceiling_answer_goes_through_both_steps(checkpoint, tmp_path, monk
 
     assert prediction.valid, prediction.reason
     event = prediction.event("panel")
-    assert (event.attachment_state, event.mechanism) == ("loose", "supported")
+    assert (event.attachment_state, event.mechanism) == ("loose", "free_fall")
     assert event.release_interval == (1.5, 3.0)
     assert event.description == CEILING_ANSWER["motion"]
     assert len(calls) == 2
@@ -455,3 +338,79 @@ def test_chat_template_disables_thinking_and_places_every_image(checkpoint):
     assert prompt.startswith("<|im_start|>system\n")
     assert prompt.count("<|vision_start|><|image_pad|><|vision_end|>") == ROUTE_FRAMES
     assert prompt.endswith("<|im_start|>assistant\n<think>\n\n</think>\n\n")
+
+
+# --- the ceiling answer's convention and the information contract ---------------------------
+
+
+@pytest.mark.parametrize(
+    ("attachment", "evolution", "release"),
+    [
+        ("secure", "supported", None),
+        ("detached", "free_fall", None),
+        ("loose", "free_fall", [2.0, 3.5]),
+        ("grounded", "rest", None),
+    ],
+)
+def test_every_pair_the_ceiling_prompt_offers_is_a_valid_answer(attachment, evolution, release):
+    request = _request("ceiling")
+    question = build_messages(request, ["it hangs"])[3]["content"][0]["text"]
+    shown = "[a, b]" if release else "null"
+    assert f'"evolution": "{evolution}" with "release_interval_s": {shown}' in question
+    answer = {
+        "id": "panel",
+        "attachment_state": attachment,
+        "evolution": evolution,
+        "release_interval_s": release,
+        "motion": "",
+    }
+    prediction = parse_answer(request, json.dumps(answer), source="vlm")
+    assert prediction.valid, prediction.reason
+    event = prediction.event("panel")
+    assert event.mechanism == evolution
+    assert event.release_interval == (None if release is None else tuple(release))
+
+
+def test_the_ceiling_prompt_example_is_a_future_release_and_valid():
+    request = _request("ceiling")
+    question = build_messages(request, ["it hangs"])[3]["content"][0]["text"]
+    example = json.loads(question.split("For example (a release expected later): ")[1])
+    assert example == {"id": "panel", **CEILING_EXAMPLE}
+    assert example["evolution"] == "free_fall" and example["release_interval_s"] is not None
+    assert parse_answer(request, json.dumps(example), source="vlm").valid
+    # What the convention rules out is not what the prompt asks for.
+    stays = {**example, "evolution": "supported"}  # "supported" with a release interval
+    assert not parse_answer(request, json.dumps(stays), source="vlm").valid
+
+
+def test_prompts_state_the_contract_and_nothing_else():
+    from pss_drake.knowledge import MATERIALS, ObjectKnowledge
+
+    panel = ObjectKnowledge("panel", "box", (1.16, 0.46, 0.076), 0.62, "ceiling_tile")
+    ball = ObjectKnowledge("ball", "sphere", (0.15,), 0.15, "hollow_ball")
+    block = ObjectKnowledge("block0", "box", (0.43, 0.16, 0.24), 0.23, "")
+    base = _request("ceiling")
+    ceiling = PredictionRequest(base.t_k, "ceiling", base.frames, base.tracks, (panel,))
+    route = PredictionRequest(base.t_k, "stack", base.frames, base.tracks, (block, ball))
+    texts = {
+        "ceiling": " ".join(
+            item["text"]
+            for message in build_messages(ceiling, ["it hangs"])
+            for item in message["content"]
+            if item["type"] == "text"
+        ),
+        "stack": build_messages(route)[1]["content"][-1]["text"],
+    }
+    assert "material ceiling_tile (" + MATERIALS["ceiling_tile"].looks + ")" in texts["ceiling"]
+    assert "extent radius 0.620 m" in texts["ceiling"]
+    assert (
+        "ball: sphere, radius 0.150 m, extent radius 0.150 m, material hollow_ball"
+        in texts["stack"]
+    )
+    assert (
+        "block0: box, size 0.430 x 0.160 x 0.240 m, extent radius 0.230 m, material unknown"
+        in (texts["stack"])
+    )
+    for text in texts.values():
+        for word in ("mass", "kg", "friction", "density", "placed", "supports are"):
+            assert word not in text.lower(), word

@@ -1,14 +1,25 @@
 """The paper's queries to Code-as-World-VL, as Qwen chat messages, and the answer they ask for.
 
+A query states only what the information contract gives (:class:`~pss_drake.knowledge.
+SceneKnowledge`, the request's ``knowledge``): the scenario and, per object, its id, shape,
+size, extent radius ``r_j`` and material class (described in words by
+:attr:`~pss_drake.knowledge.MaterialClass.looks`), with the perceived frames and the measured
+tracks of the request. No mass, friction, pose or timing from the simulator.
+
 Ceiling fixture: a two-step query. Step 1 shows up to :data:`CEILING_FRAMES` recent RGB frames
 with the measured facts (current centre, a few past ``[t, x, y, z]`` samples, the fitted
-velocity, the panel size) and asks the model to interpret the interaction in free text;
+velocity, the measured extent) and asks the model to interpret the interaction in free text;
 step 2 continues the conversation and asks for the structured event as one JSON object
-``{id, attachment_state, evolution, release_interval_s, motion}``.
+``{id, attachment_state, evolution, release_interval_s, motion}``. ``evolution`` with
+``release_interval_s`` says what the object will do (:data:`CEILING_EVOLUTIONS`, the authors'
+convention): ``supported`` with null, it stays up (only a ``secure`` object); ``free_fall``
+with null, it is falling now; ``free_fall`` with ``[a, b]``, it is still up and is released,
+and falls, at a time within ``a … b`` seconds after the observation; ``rest`` with null, it
+lies on the floor.
 
 Stack and dominoes: one query with :data:`ROUTE_FRAMES` frames, the object inventory (id,
-centre, shape, colour if known, size, extent radius) and short tracks; the answer is one JSON
-list with, per object, ``{id, attachment_state, displacements, motion}`` and five
+shape, size, extent radius, material) with the measured centres and short tracks; the answer
+is one JSON list with, per object, ``{id, attachment_state, displacements, motion}`` and five
 ``[dt, dx, dy, dz]`` rows at dt = 0.5 ... 2.5 s.
 
 Messages follow the Qwen chat format: ``[{"role": "system" | "user" | "assistant",
@@ -36,8 +47,8 @@ from pss_drake.events import (
     ObjectTrack,
     SchemaError,
 )
+from pss_drake.knowledge import MATERIALS, ObjectKnowledge
 from pss_drake.predictors.base import PredictionRequest
-from pss_drake.scenarios.base import SceneObject
 
 CEILING_FRAMES = 12
 """Most recent RGB frames shown in the ceiling query (the paper: up to 12)."""
@@ -51,6 +62,30 @@ CHAT_TEMPLATE_KWARGS = {"add_generation_prompt": True, "enable_thinking": False}
 """Arguments of ``apply_chat_template``: open the assistant turn, no thinking block."""
 DIGITS = 3
 """Decimals of metres, seconds and m/s in the prompts (mm, ms)."""
+CEILING_EVOLUTIONS = (
+    (
+        "supported",
+        "null",
+        'it stays up over the whole window (only with attachment_state "secure")',
+    ),
+    ("free_fall", "null", "it has been released and is falling now"),
+    (
+        "free_fall",
+        "[a, b]",
+        "it is still up now and will be released, and fall, at some time"
+        " between a and b seconds from now",
+    ),
+    ("rest", "null", "it lies on the floor and stays there"),
+)
+"""The ceiling answer's ``evolution`` with its ``release_interval_s``, and what each pair
+means (the authors' convention, which :func:`pss_drake.events.parse_object_event` enforces)."""
+CEILING_EXAMPLE = {
+    "attachment_state": "loose",
+    "evolution": "free_fall",
+    "release_interval_s": [2.0, 3.5],
+    "motion": "held at one end only and tilting; expected to drop within seconds",
+}
+"""The example answer of the ceiling's step 2 (a future release), its id added."""
 
 SYSTEM_PROMPT = (
     "You are a physical reasoning assistant for a legged robot walking through a scene. "
@@ -72,7 +107,7 @@ def select_frames(request: PredictionRequest) -> tuple[tuple[float, np.ndarray],
     return request.frames[-n:]
 
 
-def ceiling_target(request: PredictionRequest) -> SceneObject:
+def ceiling_target(request: PredictionRequest) -> ObjectKnowledge:
     """The ceiling query's object: the inventory's only hazard (the panel)."""
     hazards = [obj for obj in request.inventory if obj.hazard]
     if len(hazards) != 1:
@@ -203,21 +238,33 @@ def _samples(request: PredictionRequest, track: ObjectTrack, n: int) -> str:
     return "[" + ", ".join(_vec(row) for row in rows) + "]"
 
 
-def _size(obj: SceneObject) -> str:
-    if not obj.size:
+def _size(obj: ObjectKnowledge) -> str:
+    size = tuple(getattr(obj, "size", ()) or ())
+    if not size:
         return "size unknown"
     if obj.shape == "sphere":
-        return f"radius {_num(obj.size[0])} m"
-    return "size " + " x ".join(_num(s) for s in obj.size) + " m"
+        return f"radius {_num(size[0])} m"
+    return "size " + " x ".join(_num(s) for s in size) + " m"
 
 
-def _colour(obj: SceneObject) -> str:
-    """The object's colour if the inventory gives one (SceneObject has no colour field yet)."""
-    colour = getattr(obj, "colour", "")
-    return f", {colour}" if isinstance(colour, str) and colour else ""
+def _material(obj: ObjectKnowledge) -> str:
+    """The object's material class, in words where the contract's table describes it."""
+    material = getattr(obj, "material", "")
+    if not isinstance(material, str) or not material:
+        return "material unknown"
+    known = MATERIALS.get(material)
+    looks = f" ({known.looks})" if known is not None else ""
+    return f"material {material}{looks}"
 
 
-def _measured(request: PredictionRequest, obj: SceneObject, n_samples: int) -> list[str]:
+def describe_object(obj: ObjectKnowledge) -> str:
+    """What the queries say of an inventory object: exactly the contract's fields
+    (:class:`~pss_drake.knowledge.ObjectKnowledge`) but its id: shape, size, extent radius
+    ``r_j`` and material class."""
+    return f"{obj.shape}, {_size(obj)}, extent radius {_num(obj.radius)} m, {_material(obj)}"
+
+
+def _measured(request: PredictionRequest, obj: ObjectKnowledge, n_samples: int) -> list[str]:
     track = _track(request, obj.object_id)
     if track is None or track.times.shape[0] == 0:
         return ["not measured yet"]
@@ -231,36 +278,36 @@ def _measured(request: PredictionRequest, obj: SceneObject, n_samples: int) -> l
     ]
 
 
-def _ceiling_interpretation_query(request: PredictionRequest, target: SceneObject) -> str:
+def _ceiling_interpretation_query(request: PredictionRequest, target: ObjectKnowledge) -> str:
     facts = "\n".join(f"- {line}" for line in _measured(request, target, CEILING_PAST_SAMPLES))
     return (
-        f"\nThe frames show a ceiling panel '{target.object_id}' ({target.shape},"
-        f" {_size(target)}) hung above the robot's route by two point supports.\n"
+        f"\nScene: {request.scenario}. The frames show '{target.object_id}'"
+        f" ({describe_object(target)}), an object at the ceiling above the robot's route.\n"
         f"Measured facts about '{target.object_id}':\n{facts}\n\n"
-        "Interpret the interaction: is the panel still held by both supports, hanging from "
-        "one, or falling or lying on the floor? How are its supports behaving, and what will "
-        f"happen to it in the next {RELEASE_WINDOW:g} s? Answer in a few sentences."
+        "Interpret the interaction: is it held as it was mounted, held only in part,"
+        " falling, or lying on the floor? How are its supports behaving, and what will happen"
+        f" to it in the next {RELEASE_WINDOW:g} s: will it stay up, or come down, and when?"
+        " Answer in a few sentences."
     )
 
 
-def _ceiling_event_query(target: SceneObject) -> str:
-    example = {
-        "id": target.object_id,
-        "attachment_state": "loose",
-        "evolution": "supported",
-        "release_interval_s": [2.0, 3.5],
-        "motion": "hangs from one support and swings; expected to drop",
-    }
+def _ceiling_event_query(target: ObjectKnowledge) -> str:
+    example = {"id": target.object_id, **CEILING_EXAMPLE}
+    pairs = "\n".join(
+        f'  - "evolution": "{evolution}" with "release_interval_s": {release}: {meaning}'
+        for evolution, release, meaning in CEILING_EVOLUTIONS
+    )
     return (
         "Now give your prediction as exactly one JSON object and nothing else, with the fields\n"
         f'- "id": "{target.object_id}"\n'
-        f'- "attachment_state": one of {json.dumps(list(ATTACHMENT_STATES))}\n'
-        f'- "evolution": one of {json.dumps(list(MECHANISMS))} (what it does now)\n'
-        f'- "release_interval_s": [a, b], the seconds from now within which it will be released'
-        f" and start to fall, 0 <= a <= b <= {RELEASE_WINDOW:g}, or null if it will not be"
-        " released in that time\n"
+        f'- "attachment_state": one of {json.dumps(list(ATTACHMENT_STATES))}, how it is held'
+        " now (secure: as mounted; loose: still up but held only in part or weakly; detached:"
+        " nothing holds it; grounded: on the floor; uncertain: cannot tell)\n"
+        f'- "evolution", one of {json.dumps(list(MECHANISMS))}, and "release_interval_s",'
+        f" which together say what it will do over the next {RELEASE_WINDOW:g} s; use one of"
+        f" these pairs, with 0 <= a <= b <= {RELEASE_WINDOW:g}:\n{pairs}\n"
         '- "motion": a short description of its motion\n'
-        f"For example: {json.dumps(example)}"
+        f"For example (a release expected later): {json.dumps(example)}"
     )
 
 
@@ -268,10 +315,7 @@ def _route_query(request: PredictionRequest) -> str:
     lines = []
     for obj in request.inventory:
         measured = "; ".join(_measured(request, obj, ROUTE_TRACK_SAMPLES))
-        lines.append(
-            f"- {obj.object_id}: {obj.shape}{_colour(obj)}, {_size(obj)}, extent radius"
-            f" {_num(obj.radius)} m; {measured}"
-        )
+        lines.append(f"- {obj.object_id}: {describe_object(obj)}; {measured}")
     rows = ", ".join(f"[{dt}, dx, dy, dz]" for dt in DISPLACEMENT_DT)
     example = {
         "id": request.inventory[0].object_id if request.inventory else "block0",

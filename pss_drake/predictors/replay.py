@@ -11,12 +11,22 @@ must be within :data:`T_K_TOLERANCE` of the request's, and it must hold one resp
 query step. Otherwise, or when the records run out, the prediction is invalid with the
 reason. Replay is stateful (a cursor over the records); :meth:`ReplayPredictor.reset`
 rewinds it.
+
+A log of many episodes (what :class:`~pss_drake.diagrams.methods.Vlm` writes, e.g. in
+``pss-drake benchmark --predictor vlm``) tags each record's ``extra`` with the episode and
+method it was asked in; ``select`` replays only the records whose ``extra`` holds those items.
+A log none of whose records carries the selected keys (one episode's log, written by a
+:class:`~pss_drake.predictors.vlm.VlmPredictor` of one's own) is replayed whole. An episode
+logged more than once (a resumed benchmark runs an interrupted episode again) is replayed from
+its last run: the selected records after the last one whose ``t_k`` is not later than its
+predecessor's.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from pathlib import Path
+from typing import Any
 
 from pss_drake.events import EventPrediction
 from pss_drake.predictors.base import PredictionRequest, ResponseRecord, read_responses
@@ -32,7 +42,9 @@ camera period, above float noise in a re-run episode's clock)."""
 class ReplayPredictor:
     """Replays recorded responses in order (``records``: a log file or the records).
 
-    ``t_k_tolerance``: how far a record's t_k may be from the request's, s.
+    ``t_k_tolerance``: how far a record's t_k may be from the request's, s; ``select``: items
+    a record's ``extra`` must hold to be replayed (module docstring), e.g.
+    ``{"episode": "ceiling_03_p0", "method": "pss"}``.
     """
 
     name = SOURCE
@@ -42,6 +54,7 @@ class ReplayPredictor:
         records: Path | str | Iterable[ResponseRecord],
         *,
         t_k_tolerance: float = T_K_TOLERANCE,
+        select: Mapping[str, Any] | None = None,
     ) -> None:
         if isinstance(records, str | Path):
             self.origin = str(records)
@@ -49,6 +62,15 @@ class ReplayPredictor:
         else:
             self.origin = "the given records"
             self.records = tuple(records)
+        select = dict(select or {})
+        if select and any(key in r.extra for r in self.records for key in select):
+            chosen = [
+                r for r in self.records if all(r.extra.get(k) == v for k, v in select.items())
+            ]
+            starts = [i for i in range(1, len(chosen)) if chosen[i].t_k <= chosen[i - 1].t_k]
+            self.records = tuple(chosen[starts[-1] if starts else 0 :])
+            which = ", ".join(f"{k} {v}" for k, v in select.items())
+            self.origin = f"{self.origin} ({which})"
         if not t_k_tolerance >= 0.0:
             raise ValueError(f"t_k_tolerance must be >= 0, got {t_k_tolerance}")
         self.t_k_tolerance = float(t_k_tolerance)

@@ -22,16 +22,27 @@ from loading the model to the schema, is an invalid prediction with a reason.
 
 transformers and torch are imported only when the model is loaded, so the parser (used by the
 ``replay`` backend) needs neither.
+
+In an episode the backend is the :class:`~pss_drake.diagrams.methods.Vlm` spec of the PSS
+methods' occupancy; the paper's benchmark with it is one command (the checkpoint downloaded
+beforehand, e.g. with ``hf download MirroS-Lab/Code-as-World-VL-9B --local-dir DIR``)::
+
+    pss-drake benchmark --methods pss --predictor vlm \\
+        --checkpoint ~/models/Code-as-World-VL-9B --out out/vlm
+
+and ``pss-drake episode CASE --method pss --predictor vlm --checkpoint DIR`` runs one episode.
 """
 
 from __future__ import annotations
 
+import copy
+import functools
 import importlib.util
 import json
 import math
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -232,7 +243,8 @@ class VlmPredictor:
     ``dtype``: ``"auto"`` (the checkpoint's, bf16 for Code-as-World-VL), a torch dtype or
     its name; ``max_new_tokens``: per model call; ``max_time``: wall seconds a model call may
     generate for (None: no limit; generation then stops and the cut answer is invalid);
-    ``log``: where every raw response goes.
+    ``log``: where every raw response goes; ``log_extra``: items added to every record's
+    ``extra`` (e.g. the episode it was asked in, which the ``replay`` backend selects by).
     """
 
     name = SOURCE
@@ -247,6 +259,7 @@ class VlmPredictor:
         max_time: float | None = None,
         trust_remote_code: bool = False,
         log: ResponseLog | None = None,
+        log_extra: Mapping[str, Any] | None = None,
     ) -> None:
         self.checkpoint = Path(checkpoint)
         check_checkpoint(self.checkpoint, trust_remote_code=trust_remote_code)
@@ -260,9 +273,20 @@ class VlmPredictor:
         self.max_time = max_time
         self.trust_remote_code = bool(trust_remote_code)
         self.log = log
+        self.log_extra = dict(log_extra or {})
         self._model: Any = None
         self._processor: Any = None
         self._load_error: str | None = None
+
+    def with_log(
+        self, log: ResponseLog | None, extra: Mapping[str, Any] | None = None
+    ) -> VlmPredictor:
+        """This predictor writing to ``log`` with ``extra`` in every record, sharing this one's
+        loaded model and processor (nothing is loaded again)."""
+        other = copy.copy(self)
+        other.log = log
+        other.log_extra = dict(extra or {})
+        return other
 
     @property
     def model(self) -> Any:
@@ -365,7 +389,11 @@ class VlmPredictor:
         prediction: EventPrediction,
         wall_s: float,
     ) -> None:
-        extra = {"checkpoint": str(self.checkpoint), "wall_s": round(wall_s, 3)}
+        extra = {
+            **self.log_extra,
+            "checkpoint": str(self.checkpoint),
+            "wall_s": round(wall_s, 3),
+        }
         try:
             self.log.append(request, responses, source=SOURCE, prediction=prediction, extra=extra)
         except (OSError, ValueError) as error:
@@ -377,3 +405,22 @@ def _describe(error: BaseException) -> str:
     if isinstance(error, CheckpointError):
         return text
     return f"{type(error).__name__}: {text}"
+
+
+@functools.lru_cache(maxsize=1)
+def loaded_predictor(
+    checkpoint: str, device: str = "auto", max_new_tokens: int = DEFAULT_MAX_NEW_TOKENS
+) -> VlmPredictor:
+    """A :class:`VlmPredictor` of ``checkpoint`` with its model loaded now, kept for this
+    process's next call with the same arguments (the episodes of a benchmark share one
+    loaded model; loading a 9B checkpoint takes longer than an answer may). ``device``
+    ``auto`` is the GPU when torch sees one. Raises FileNotFoundError or CheckpointError
+    (:meth:`VlmPredictor.load`); give each episode its own log with
+    :meth:`VlmPredictor.with_log`."""
+    if device == "auto":
+        import torch
+
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    predictor = VlmPredictor(checkpoint, device=device, max_new_tokens=max_new_tokens)
+    predictor.load()
+    return predictor
