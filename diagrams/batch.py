@@ -29,7 +29,7 @@ from tqdm import tqdm
 
 from pss_drake.scenarios.base import N_POSES, CaseSpec
 
-from .methods import MethodSpec, method
+from .methods import METHODS, MethodSpec, method, predictor_label
 
 RESULTS_FILE = "results.jsonl"
 TORN_FILE = "results.torn"
@@ -196,7 +196,7 @@ def append_row(directory: Path, row: dict) -> None:
 def _row_without_result(config: Configuration, **fields) -> dict:
     """A row that identifies its configuration but carries no episode result."""
     case = config.case
-    return {
+    row = {
         "case_id": config.key[0],
         "base_case": case.case_id,
         "scenario": case.scenario,
@@ -207,6 +207,8 @@ def _row_without_result(config: Configuration, **fields) -> dict:
         "safe": None,
         **fields,
     }
+    predictor = _predictor_of(config.method)
+    return row if predictor is None else {**row, "predictor": predictor}
 
 
 def error_row(config: Configuration, error: BaseException) -> dict:
@@ -329,6 +331,48 @@ def _calibration_conflicts(rows: list[dict], configs: list[Configuration]) -> li
     )
 
 
+def _predictor_of(spec: MethodSpec) -> str | None:
+    """The ``predictor`` a row of ``spec`` records (None for a method without a backend)."""
+    return predictor_label(getattr(spec.occupancy, "predictor", None))
+
+
+def _predictor_conflicts(rows: list[dict], configs: list[Configuration]) -> list[str]:
+    """The methods whose rows in a folder were run with another predictor backend than these
+    configurations' (a row without the field, of an older version, ran the registered
+    method's backend)."""
+    wanted = {c.method.name: _predictor_of(c.method) for c in configs}
+    held = set()
+    for r in rows:
+        name = r.get("method")
+        if wanted.get(name) is None:
+            continue
+        default = _predictor_of(METHODS[name]) if name in METHODS else None
+        label = r.get("predictor", default)
+        if label is not None and label != wanted[name]:
+            held.add((name, label))
+    return sorted(f"{m} rows with predictor {p}, this run's {wanted[m]}" for m, p in held)
+
+
+def _latency_conflicts(rows: list[dict], configs: list[Configuration]) -> list[str]:
+    """The methods whose rows in a folder were run with another declared latency than these
+    configurations' (a row without the field, of an older version, is not checked)."""
+    wanted = {
+        c.method.name: float(c.method.occupancy.latency)
+        for c in configs
+        if hasattr(c.method.occupancy, "latency")
+    }
+    held = {
+        (r["method"], float(r["latency"]))
+        for r in rows
+        if r.get("method") in wanted and r.get("latency") is not None
+    }
+    return sorted(
+        f"{m} rows with latency {x} s, this run's {wanted[m]} s"
+        for m, x in held
+        if abs(x - wanted[m]) > 1e-9
+    )
+
+
 def _base_case(row: dict) -> str | None:
     """The base case of a row (older rows only carry ``CASE_pN``)."""
     if row.get("base_case"):
@@ -353,8 +397,9 @@ def run_batch(
     """Run every configuration without a finished row; return counts. Raises
     :class:`ResultsFolderError` if another run holds ``out``, if ``out`` holds rows of one of
     these base case ids generated from another seed (base case ids repeat across seeds, so
-    those rows would pass for these cases' own), or rows of a calibrated method run with
-    another calibration (a row records its calibration's label)."""
+    those rows would pass for these cases' own), rows of a calibrated method run with
+    another calibration (a row records its calibration's label), or rows of a method run with
+    another predictor backend (a row records its ``predictor``)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     with FolderLock(out):
@@ -387,6 +432,17 @@ def _run_locked(configs, out: Path, workers, executor, ray_address, progress) ->
         raise ResultsFolderError(
             f"{out} holds rows run with another calibration ({'; '.join(conflicts)}); use"
             " another --out"
+        )
+    conflicts = _predictor_conflicts(rows, configs)
+    if conflicts:
+        raise ResultsFolderError(
+            f"{out} holds rows run with another predictor ({'; '.join(conflicts)}); use"
+            " another --out"
+        )
+    conflicts = _latency_conflicts(rows, configs)
+    if conflicts:
+        raise ResultsFolderError(
+            f"{out} holds rows run with another latency ({'; '.join(conflicts)}); use another --out"
         )
     done = {
         k

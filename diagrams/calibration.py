@@ -6,6 +6,12 @@ recorded (:class:`~pss_drake.diagrams.methods.Recorded`) and the world's state l
 0.1 s, run over the whole horizon (it does not stop at the goal). Afterwards the answers are
 scored against where the objects truly went (:mod:`pss_drake.calibration.records`) and the
 trajectory is saved.
+
+The backend is the policy's own (the world model) unless a ``predictor`` spec is given
+(:class:`~pss_drake.diagrams.methods.Vlm`, :class:`~pss_drake.diagrams.methods.Replay`): a
+calibration of the paper's VLM is ``pss-drake calibrate --predictor vlm --checkpoint DIR``.
+Each trajectory records the backend it ran (``predictor``), and a folder of trajectories run
+with another one is refused.
 """
 
 from __future__ import annotations
@@ -15,6 +21,7 @@ from collections.abc import Iterable
 from concurrent.futures import as_completed
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from pydrake.systems.framework import DiagramBuilder
@@ -43,16 +50,26 @@ from pss_drake.calibration.trajectories import (
     coverage_of_held_out,
     held_out_scores,
     latency_figures,
+    load_trajectory,
     save_trajectory,
     trajectory_case,
     trajectory_path,
 )
-from pss_drake.scenarios.base import placed_inventory
+from pss_drake.knowledge import SceneKnowledge
+from pss_drake.prediction_updates import DECLARED_LATENCY
 from pss_drake.scenarios.registry import SCENARIOS
 
 from .batch import FolderLock, process_pool, runs_in_process
 from .episode import Episode, add_episode, run_episode
-from .methods import METHODS, BackupCbf, MethodSpec, PredictedOccupancy, Recorded, WorldModel
+from .methods import (
+    METHODS,
+    BackupCbf,
+    MethodSpec,
+    PredictedOccupancy,
+    Recorded,
+    WorldModel,
+    predictor_label,
+)
 
 POLICY_METHODS: dict[str, MethodSpec] = {
     DATA_POLICY: MethodSpec(
@@ -73,23 +90,34 @@ IN_PROCESS_TRAJECTORIES = 20
 fresh subprocess per group (:func:`~pss_drake.diagrams.batch.runs_in_process`)."""
 
 
-def trajectory_method(spec: TrajectorySpec) -> MethodSpec:
-    """The method trajectory ``spec`` runs, its backend's answers recorded."""
+def trajectory_method(spec: TrajectorySpec, predictor: Any = None) -> MethodSpec:
+    """The method trajectory ``spec`` runs, its backend's answers recorded; ``predictor``: a
+    backend spec in place of the policy's own (None: the policy's)."""
     chosen = POLICY_METHODS[spec.policy]
     if spec.calibration is not None:
         chosen = chosen.with_calibration(spec.calibration)
-    occupancy = replace(chosen.occupancy, predictor=Recorded(chosen.occupancy.predictor))
+    backend = chosen.occupancy.predictor if predictor is None else predictor
+    occupancy = replace(chosen.occupancy, predictor=Recorded(backend))
     return replace(chosen, occupancy=occupancy)
 
 
-def run_trajectory(spec: TrajectorySpec) -> tuple[np.ndarray, np.ndarray, dict, str]:
+def trajectory_predictor(predictor: Any = None) -> str:
+    """What a trajectory records of its backend (the policies' own: ``world_model``)."""
+    return predictor_label(WorldModel() if predictor is None else predictor)
+
+
+def run_trajectory(
+    spec: TrajectorySpec, predictor: Any = None
+) -> tuple[np.ndarray, np.ndarray, dict, str]:
     """Run one calibration trajectory: its error entries
     (:func:`~pss_drake.calibration.records.trajectory_errors`), the event class of each answer
     (:func:`~pss_drake.calibration.records.trajectory_classes`), metadata, and the answers
-    with what they were made from (:func:`~pss_drake.calibration.records.answers_to_json`)."""
+    with what they were made from (:func:`~pss_drake.calibration.records.answers_to_json`).
+    ``predictor``: a backend spec in place of the policy's own world model."""
     case = trajectory_case(spec)
     builder = DiagramBuilder()
-    parts = add_episode(builder, case, trajectory_method(spec), pose_index=spec.pose_index)
+    method_spec = trajectory_method(spec, predictor)
+    parts = add_episode(builder, case, method_spec, pose_index=spec.pose_index)
     log = LogVectorOutput(
         parts.station.GetOutputPort("state"), builder, publish_period=TRUTH_PERIOD
     )
@@ -112,13 +140,13 @@ def run_trajectory(spec: TrajectorySpec) -> tuple[np.ndarray, np.ndarray, dict, 
     objects = parts.scene.objects
     truth = object_truth(model, objects, times, states)
     index_set = object_index_set(case.scenario)
-    predictor: RecordingPredictor = parts.perception.predictor.predictor
-    # Scored with the inventory the episode's occupancy uses (placed centres included).
-    inventory = placed_inventory(model, objects)
+    recording: RecordingPredictor = parts.perception.predictor.predictor
+    # Scored with the inventory the episode's occupancy uses: the information contract's.
+    inventory = SceneKnowledge.of(case.scenario, objects).objects
     region = workspace(case)
-    errors = trajectory_errors(predictor.records, truth, inventory, index_set, region=region)
-    classes = trajectory_classes(predictor.records, inventory, index_set, region=region)
-    answers = answers_to_json(predictor.records, inventory, region)
+    errors = trajectory_errors(recording.records, truth, inventory, index_set, region=region)
+    classes = trajectory_classes(recording.records, inventory, index_set, region=region)
+    answers = answers_to_json(recording.records, inventory, region)
     meta = {
         "index": spec.index,
         "seed": spec.seed,
@@ -127,10 +155,11 @@ def run_trajectory(spec: TrajectorySpec) -> tuple[np.ndarray, np.ndarray, dict, 
         "hazardous": case.hazardous,
         "pose_index": spec.pose_index,
         **spec.closed_loop(),
+        "predictor": trajectory_predictor(predictor),
         "episode": {k: row[k] for k in ("safe", "goal_reached", "wall_time", "sim_time")},
         "first_hazard_contact_time": row["first_hazard_contact_time"],
-        "latencies": [r.latency for r in predictor.records],
-        "invalid": sum(not r.prediction.valid for r in predictor.records),
+        "latencies": [r.latency for r in recording.records],
+        "invalid": sum(not r.prediction.valid for r in recording.records),
         "error": None,
     }
     return errors, classes, meta, answers
@@ -142,12 +171,13 @@ def _run_and_save(
     seed0: int,
     policy: str = DATA_POLICY,
     calibration: str | None = None,
+    predictor: Any = None,
 ) -> list[dict]:
     metas = []
     for index in indices:
         spec = TrajectorySpec(index, seed0, policy, calibration)
         try:
-            errors, classes, meta, answers = run_trajectory(spec)
+            errors, classes, meta, answers = run_trajectory(spec, predictor)
         except Exception as error:  # noqa: BLE001 - a failed trajectory is recorded, not dropped
             errors = classes = answers = None
             meta = {
@@ -155,6 +185,7 @@ def _run_and_save(
                 "seed": spec.seed,
                 "scenario": spec.scenario,
                 **spec.closed_loop(),
+                "predictor": trajectory_predictor(predictor),
                 "error": "".join(traceback.format_exception(error))[-4000:],
             }
         save_trajectory(Path(directory), errors, meta, classes, answers)
@@ -171,23 +202,47 @@ def generate(
     policy: str = DATA_POLICY,
     calibration: Path | str | None = None,
     progress: bool = True,
+    predictor: Any = None,
 ) -> list[dict]:
     """Run the trajectories of ``indices`` that ``directory`` does not hold yet, with
     ``policy`` (:data:`~pss_drake.calibration.trajectories.POLICIES`; ``pss`` with the
-    ``calibration`` file), and return their metadata. Raises ``ValueError`` before running any
-    if one it holds was run with another closed loop, and
+    ``calibration`` file) asking ``predictor`` (a backend spec; None: the policy's world
+    model), and return their metadata. Raises ``ValueError`` before running any if one it
+    holds was run with another closed loop or backend, and
     :class:`~pss_drake.diagrams.batch.ResultsFolderError` if another run holds the folder."""
     calibration = None if calibration is None else str(calibration)
     indices = list(indices)
     Path(directory).mkdir(parents=True, exist_ok=True)
     with FolderLock(Path(directory)):
-        return _generate(directory, indices, seed0, workers, policy, calibration, progress)
+        return _generate(
+            directory, indices, seed0, workers, policy, calibration, progress, predictor
+        )
 
 
-def _generate(directory, indices, seed0, workers, policy, calibration, progress) -> list[dict]:
+def check_predictor(directory: Path, indices: Iterable[int], predictor: Any = None) -> None:
+    """Raise ``ValueError`` if a trajectory of ``indices`` that ``directory`` holds asked
+    another backend than ``predictor`` (a trajectory without the record asked the world
+    model)."""
+    want = trajectory_predictor(predictor)
+    for i in indices:
+        path = trajectory_path(directory, i)
+        if not path.exists():
+            continue
+        got = load_trajectory(path)[2].get("predictor", trajectory_predictor())
+        if got != want:
+            raise ValueError(
+                f"{path} was run with predictor {got}, not {want}; use another --dir for each"
+                " predictor"
+            )
+
+
+def _generate(
+    directory, indices, seed0, workers, policy, calibration, progress, predictor=None
+) -> list[dict]:
     from tqdm import tqdm
 
     check_closed_loop(directory, indices, TrajectorySpec(0, seed0, policy, calibration))
+    check_predictor(directory, indices, predictor)
     pending = [i for i in indices if not trajectory_path(directory, i).exists()]
     # The trajectories of one (seed, scenario) run in one task: their cases are made once.
     groups: dict[tuple[int, int], list[int]] = {}
@@ -197,14 +252,16 @@ def _generate(directory, indices, seed0, workers, policy, calibration, progress)
     bar = tqdm(total=len(pending), desc="calibration trajectories", disable=not progress)
     if runs_in_process(workers, len(pending), IN_PROCESS_TRAJECTORIES):
         for group in groups.values():
-            metas.extend(_run_and_save(str(directory), group, seed0, policy, calibration))
+            metas.extend(
+                _run_and_save(str(directory), group, seed0, policy, calibration, predictor)
+            )
             bar.update(len(group))
         bar.close()
         return metas
     # A fresh process per group: each episode leaves ~100 MB behind (runs_in_process).
     with process_pool(max(workers, 1), max_tasks_per_child=1) as pool:
         futures = {
-            pool.submit(_run_and_save, str(directory), g, seed0, policy, calibration): g
+            pool.submit(_run_and_save, str(directory), g, seed0, policy, calibration, predictor): g
             for g in groups.values()
         }
         for future in as_completed(futures):
@@ -239,6 +296,7 @@ def calibrate(
     resplits: int = 0,
     policy: str = DATA_POLICY,
     progress: bool = True,
+    predictor: Any = None,
 ) -> dict:
     """Make a calibration, or check one, and return its figures (``pss-drake calibrate``).
 
@@ -248,7 +306,9 @@ def calibrate(
     ``coverage`` also runs the ``n_test`` held-out trajectories after them, by ``policy``
     (``pss`` runs them with ``calibration`` in the loop), and reports joint coverage per
     scenario and over all; ``resplits`` K > 0 adds the spread of coverage over K random
-    re-splits of the calibration and held-out scores (data-policy trajectories only). Raises
+    re-splits of the calibration and held-out scores (data-policy trajectories only).
+    ``predictor``: the backend every trajectory asks (a spec such as
+    :class:`~pss_drake.diagrams.methods.Vlm`; None: the policies' world model). Raises
     ``ValueError`` for settings that do not fit together."""
     from pss_drake.calibration import load_calibration, save_calibration
     from pss_drake.calibration.conformal import resplit_coverage
@@ -264,9 +324,21 @@ def calibrate(
     n_fit = n_train + n_cal
     test = range(n_fit, n_fit + n_test)
     if calibration is None:
-        generate(directory, range(n_fit), seed0=seed0, workers=workers, progress=progress)
+        generate(
+            directory,
+            range(n_fit),
+            seed0=seed0,
+            workers=workers,
+            progress=progress,
+            predictor=predictor,
+        )
         made = calibration_from_runs(
-            directory, n_train=n_train, n_cal=n_cal, seed0=seed0, delta=delta
+            directory,
+            n_train=n_train,
+            n_cal=n_cal,
+            seed0=seed0,
+            delta=delta,
+            predictor=trajectory_predictor(predictor),
         )
         path = save_calibration(out or Path(directory) / "calibration.json", made)
         latencies = latency_figures(directory, range(n_fit))
@@ -275,6 +347,7 @@ def calibrate(
         latencies = {}
     figures = {
         "calibration": str(path),
+        "predictor": made.settings.get("predictor", "unknown"),
         "q_hat": made.q_hat,
         "n_cal": made.n_cal,
         "n_train": dict(made.n_train),
@@ -289,6 +362,11 @@ def calibrate(
         },
         **latencies,
     }
+    if latencies.get("latency"):
+        # The declared latency must cover the compute time measured here (its p99).
+        slowest = max(v["p99_ms"] for v in latencies["latency"].values())
+        figures["declared_latency_s"] = DECLARED_LATENCY
+        figures["p99_within_declared_latency"] = slowest <= 1e3 * DECLARED_LATENCY
     if not coverage:
         return figures
     in_loop = None if policy == DATA_POLICY else calibration
@@ -300,10 +378,12 @@ def calibrate(
         policy=policy,
         calibration=in_loop,
         progress=progress,
+        predictor=predictor,
     )
     held_out = held_out_scores(directory, made, test)
     report = coverage_of_held_out(made, held_out)
     figures["coverage_policy"] = policy
+    figures["coverage_predictor"] = trajectory_predictor(predictor)
     figures["held_out"] = latency_figures(directory, test)
     figures["coverage"] = {
         "overall": _coverage_dict(report.overall),

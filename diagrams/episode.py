@@ -37,7 +37,7 @@ from pss_drake.scenarios.base import N_POSES, POSE_DXY, POSE_YAW, CaseSpec, Scen
 from pss_drake.scenes import Go1Scene, go1_scene_from_spec
 from pss_drake.systems.episode import CurrentGeometry, EpisodeMonitor
 
-from .methods import MethodSpec, backup_horizon, method
+from .methods import MethodSpec, backup_horizon, method, predictor_label
 from .navigator import Navigator
 from .station import Go1Station
 
@@ -431,6 +431,10 @@ def run_episode(
             "rejected": memory.rejected,
             "overtime": memory.overtime,
         }
+        row["predictor"] = predictor_label(
+            getattr(episode.parts.method.occupancy, "predictor", None)
+        )
+        row["latency"] = float(episode.parts.method.occupancy.latency)
     label = episode.parts.method.calibration_label()
     return row if label is None else {**row, "calibration": label}
 

@@ -27,7 +27,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from pss_drake.prediction_updates import TIME_LIMIT
+from pss_drake.prediction_updates import DECLARED_LATENCY, TIME_LIMIT
+from pss_drake.predictors.vlm import DEFAULT_MAX_NEW_TOKENS
 
 if TYPE_CHECKING:
     from pydrake.systems.framework import LeafSystem, System
@@ -110,6 +111,95 @@ class Recorded:
         return RecordingPredictor(self.inner.make(parts))
 
 
+@dataclass(frozen=True)
+class Vlm:
+    """The paper's backend: Code-as-World-VL (or another image-text-to-text model) from a
+    local checkpoint folder, offline, asked the paper's queries
+    (:class:`~pss_drake.predictors.vlm.VlmPredictor`).
+
+    - ``checkpoint``: the checkpoint folder (e.g. where ``hf download
+      MirroS-Lab/Code-as-World-VL-9B --local-dir DIR`` put it); safetensors weights only.
+    - ``max_new_tokens``: per model call.
+    - ``log``: a JSON-lines file every raw response is appended to, tagged with its episode
+      and method, which :class:`Replay` replays (None: not logged).
+    - ``device``: a torch device, or ``auto`` (the GPU when there is one).
+
+    The model is loaded when the episode is built (a checkpoint that cannot be loaded raises
+    :class:`~pss_drake.predictors.vlm.CheckpointError` then, never a run of invalid answers),
+    once per process: the episodes a process runs share it
+    (:func:`~pss_drake.predictors.vlm.loaded_predictor`). On the command line:
+    ``pss-drake benchmark --methods pss --predictor vlm --checkpoint DIR --out OUT``.
+    """
+
+    checkpoint: str
+    max_new_tokens: int = DEFAULT_MAX_NEW_TOKENS
+    log: str | None = None
+    device: str = "auto"
+
+    privileged = False
+
+    @property
+    def label(self) -> str:
+        """What a result row records of it (:func:`predictor_label`)."""
+        return f"vlm:{self.checkpoint}"
+
+    def make(self, parts: EpisodeParts) -> Predictor:
+        from pss_drake.predictors.base import ResponseLog
+        from pss_drake.predictors.vlm import loaded_predictor
+
+        loaded = loaded_predictor(str(self.checkpoint), self.device, int(self.max_new_tokens))
+        log = None if self.log is None else ResponseLog(self.log)
+        return loaded.with_log(log, Vlm.episode_tags(parts))
+
+    @staticmethod
+    def episode_tags(parts: EpisodeParts) -> dict[str, Any]:
+        """The items a response log's records carry to say which episode asked them: the
+        case (``CASE_pN``), its seed and the method's name."""
+        case = parts.case
+        return {
+            "episode": f"{case.case_id}_p{parts.pose.index}",
+            "seed": case.seed,
+            "method": parts.method.name,
+        }
+
+
+@dataclass(frozen=True)
+class Replay:
+    """Recorded VLM answers fed back through the same parser
+    (:class:`~pss_drake.predictors.replay.ReplayPredictor`): ``log`` is a response log that
+    :class:`Vlm` wrote (its records of this episode and method are replayed, in order) or
+    one episode's log (replayed whole). No model, no GPU."""
+
+    log: str
+
+    privileged = False
+
+    @property
+    def label(self) -> str:
+        """What a result row records of it (:func:`predictor_label`)."""
+        return f"replay:{self.log}"
+
+    def make(self, parts: EpisodeParts) -> Predictor:
+        from pss_drake.predictors.replay import ReplayPredictor
+
+        return ReplayPredictor(self.log, select=Vlm.episode_tags(parts))
+
+
+def predictor_label(predictor: Any) -> str | None:
+    """What a result row's ``predictor`` says of a backend spec (an occupancy's
+    ``predictor``): ``world_model``, ``oracle``, ``vlm:CHECKPOINT``, ``replay:LOG``, or a
+    user's spec's ``label`` (its class name without one); None for no backend."""
+    if predictor is None:
+        return None
+    label = getattr(predictor, "label", None)
+    if isinstance(label, str):
+        return label
+    if isinstance(predictor, Recorded):
+        return predictor_label(predictor.inner)
+    known = {WorldModel: "world_model", Oracle: "oracle"}
+    return known.get(type(predictor), type(predictor).__name__)
+
+
 # ------------------------------------------------------------------------ occupancy sources
 
 
@@ -134,14 +224,16 @@ class PredictedOccupancy:
     - ``predictor``: the backend spec (:class:`WorldModel`, :class:`Oracle`, ...).
     - ``calibration``: :data:`SHIPPED`, a calibration file's path, a
       :class:`~pss_drake.calibration.CalibrationSet`, or None for no conformal margin.
-    - ``latency``: how long after its request an answer comes into force, s.
+    - ``latency``: how long after its request an answer comes into force, s (default
+      :data:`~pss_drake.prediction_updates.DECLARED_LATENCY`, the world model's measured
+      p99 compute time rounded up).
     - ``time_limit``: wall time the backend may take for one answer, s (a slower answer is
       invalid and counted).
     """
 
     predictor: Any = WorldModel()
     calibration: str | Path | CalibrationSet | None = SHIPPED
-    latency: float = 0.0
+    latency: float = DECLARED_LATENCY
     time_limit: float = TIME_LIMIT
 
     def calibration_set(self) -> CalibrationSet | None:
@@ -162,7 +254,6 @@ class PredictedOccupancy:
 
     def add(self, builder, parts: EpisodeParts) -> System:
         from pss_drake.calibration import part_for_scene, workspace
-        from pss_drake.scenarios.base import placed_inventory
 
         from .perception import PssPerception
 
@@ -176,10 +267,9 @@ class PredictedOccupancy:
             "pss_perception",
             PssPerception(
                 model=model,
-                # The predictor and the occupancy are told where each object was placed: an
-                # object not seen yet (a ball behind the dominoes it will strike) is taken to
-                # be there, at rest, and the calibration scores it so.
-                inventory=placed_inventory(model, parts.scene.objects),
+                # The camera labels these bodies; the predictor is told only the information
+                # contract of them (pss_drake.knowledge.SceneKnowledge).
+                inventory=parts.scene.objects,
                 scenario=parts.case.scenario,
                 predictor=self.predictor.make(parts),
                 calibration=part,

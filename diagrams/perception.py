@@ -18,9 +18,10 @@ from pydrake.systems.framework import Diagram, DiagramBuilder
 
 from pss_drake.calibration import Calibration, Region
 from pss_drake.cbf import FilterConfig
-from pss_drake.prediction_updates import TIME_LIMIT
+from pss_drake.prediction_updates import DECLARED_LATENCY, TIME_LIMIT
 from pss_drake.predictors.base import Predictor
 from pss_drake.scenarios.base import SceneObject
+from pss_drake.segmentation import StaticMap
 from pss_drake.systems.conformal import ConformalOccupancy
 from pss_drake.systems.perception import ObjectTracker, PrivilegedTracks, RgbdCamera
 from pss_drake.systems.predictor import EventPredictor
@@ -57,9 +58,12 @@ class PssPerception(Diagram):
         region: the workspace the calibration covers
             (:func:`~pss_drake.calibration.index_set.workspace`).
         filter_config: the filter's settings, for the recoverability check.
-        latency: how long after its request an answer comes into force, s.
+        latency: how long after its request an answer comes into force, s (default
+            :data:`~pss_drake.prediction_updates.DECLARED_LATENCY`).
         privileged_tracks: replace the camera and tracker by exact simulator tracks (the
-            oracle upper bound only).
+            oracle upper bound only). Otherwise the tracker measures object masks perceived
+            from the camera's RGB and depth (:mod:`pss_drake.segmentation`, the room's
+            fixed structure from ``model`` as its map), never the renderer's labels.
         time_limit: wall time the backend may take for one answer, s; a slower answer is
             invalid and counted (:class:`~pss_drake.systems.predictor.EventPredictor`).
     """
@@ -74,7 +78,7 @@ class PssPerception(Diagram):
         calibration: Calibration | None = None,
         region: Region | None = None,
         filter_config: FilterConfig | None = None,
-        latency: float = 0.0,
+        latency: float = DECLARED_LATENCY,
         privileged_tracks: bool = False,
         time_limit: float = TIME_LIMIT,
     ) -> None:
@@ -92,7 +96,8 @@ class PssPerception(Diagram):
                 "rgbd_camera", RgbdCamera(model=model, objects=inventory)
             )
             self.tracker = builder.AddNamedSystem(
-                "object_tracker", ObjectTracker(objects=inventory)
+                "object_tracker",
+                ObjectTracker(objects=inventory, static_map=StaticMap.from_model(model, inventory)),
             )
             builder.ExportInput(self.camera.GetInputPort("state"), "state")
         self.predictor = builder.AddNamedSystem(

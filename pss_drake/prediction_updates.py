@@ -33,6 +33,13 @@ UNRECOVERABLE = "the current state is not recoverable under this prediction"
 TIME_LIMIT = 30.0
 """Wall time a backend may take for one answer by default, s: the world model's p99 is well
 under 1 s on 2 cores, a 9B VLM's two query steps a few seconds on a GPU."""
+DECLARED_LATENCY = 0.4
+"""How long after its request a ``pss`` answer comes into force by default, s: at least the
+world model's p99 compute time per answer on a 2-core machine with both cores busy, rounded up
+to 0.1 s (the stack's rollouts are the slowest, ~0.35 s at p99 with other work on the cores;
+``pss-drake calibrate`` measures it again on its trajectories and says whether it is still
+within this). The robot acts on an answer only once it could have
+been computed. A slower backend (a 9B VLM) declares its own (``PredictedOccupancy.latency``)."""
 RECOVERABLE_TOLERANCE = 1e-9
 """Margins above ``-tolerance`` count as non-negative, m."""
 

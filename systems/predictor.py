@@ -16,6 +16,7 @@ from pss_drake.camera import RgbdFrame
 from pss_drake.cbf import FilterConfig, backup_margins, occupancy_grid
 from pss_drake.dynamics import DoubleIntegratorBrakeFlow
 from pss_drake.events import EventPrediction, Tracks
+from pss_drake.knowledge import SceneKnowledge
 from pss_drake.motion import MotionConfig
 from pss_drake.prediction_updates import (
     RECOVERABLE_TOLERANCE,
@@ -99,8 +100,9 @@ class EventPredictor(LeafSystem):
             raise ValueError(f"EventPredictor: time_limit must be finite and > 0, got {time_limit}")
         self._time_limit = float(time_limit)
         self._predictor = predictor
-        self._scenario = scenario
         self._inventory = tuple(inventory)
+        # What the backend is told: the information contract, nothing of the simulator.
+        self._knowledge = SceneKnowledge.of(scenario, self._inventory)
         self._ids = tuple(o.object_id for o in self._inventory)
         self._period = period
         self._first = first_request
@@ -185,13 +187,7 @@ class EventPredictor(LeafSystem):
                 **review,
             )
         if self._is_request_time(t):
-            request = PredictionRequest(
-                t_k=t,
-                scenario=self._scenario,
-                frames=frames,
-                tracks=tracks,
-                inventory=self._inventory,
-            )
+            request = PredictionRequest.of(t, self._knowledge, frames, tracks)
             started = time.perf_counter()
             answer = self._predictor.predict(request)
             took = time.perf_counter() - started

@@ -196,3 +196,34 @@ def test_episode_refuses_a_calibration_for_a_method_without_one(tmp_path, capsys
     argv = ["episode", "stack_00", "--method", "backup_cbf"]
     assert cli([*argv, "--calibration", str(_shipped_copy(tmp_path))]) == 2
     assert "method backup_cbf uses no conformal calibration" in capsys.readouterr().err
+
+
+def test_a_declared_latency_reaches_the_pss_rows_and_a_folder_of_another_is_refused(
+    tmp_path, monkeypatch, capsys
+):
+    ran = _never_run(monkeypatch)
+    argv = ["benchmark", "--methods", "pss", "backup_cbf", "--cases", "stack_00", "--poses"]
+    assert cli([*argv, "1", "--latency", "1.5", "--out", str(tmp_path)]) == 0
+    by_method = {c.method.name: c.method for c in ran}
+    assert by_method["pss"].occupancy.latency == 1.5
+    assert not hasattr(by_method["backup_cbf"].occupancy, "latency")
+    row = {"case_id": "stack_00_p0", "base_case": "stack_00", "method": "pss", "latency": 1.5}
+    (tmp_path / RESULTS_FILE).write_text(json.dumps({**row, "error": None}) + "\n")
+    capsys.readouterr()
+    assert cli([*argv, "1", "--latency", "0.5", "--out", str(tmp_path)]) == 2
+    assert "another latency (pss rows with latency 1.5 s, this run's 0.5 s)" in (
+        capsys.readouterr().err
+    )
+
+
+@pytest.mark.parametrize("value", ["-1", "inf", "nan"])
+def test_a_latency_must_be_a_finite_non_negative_time(value, tmp_path, capsys):
+    argv = ["benchmark", "--methods", "pss", "--latency", value, "--out", str(tmp_path)]
+    assert cli(argv) == 2
+    assert "--latency: must be a finite number >= 0" in capsys.readouterr().err
+
+
+def test_a_latency_needs_a_method_that_asks_a_predictor(tmp_path, capsys):
+    argv = ["benchmark", "--methods", "backup_cbf", "--latency", "1", "--out", str(tmp_path)]
+    assert cli(argv) == 2
+    assert "none of the methods asks a predictor" in capsys.readouterr().err

@@ -9,6 +9,7 @@ from pydrake.systems.analysis import Simulator
 
 from pss_drake.events import EventPrediction, ObjectEvent, ObjectTrack, Tracks
 from pss_drake.prediction_updates import (
+    DECLARED_LATENCY,
     UNRECOVERABLE,
     AcceptanceConfig,
     PredictorMemory,
@@ -220,7 +221,7 @@ def test_pss_oracle_episode_runs_and_its_predictions_are_accepted():
     row = run_episode(episode)
     assert row["error"] is None and row["method"] == "pss_oracle" and row["safe"]
     simulator = Simulator(episode.diagram)
-    simulator.AdvanceTo(2.05)
+    simulator.AdvanceTo(2.0 + DECLARED_LATENCY + 0.05)  # both answers in force
     perception = episode.parts.perception
     assert perception.camera is None, "the oracle reads exact tracks, not the camera"
     predictor = perception.predictor
@@ -254,7 +255,7 @@ def test_camera_chain_feeds_frames_and_tracks_to_the_predictor():
     assert memory.frames[-1][1].shape == (120, 160, 3)
     # The occupancy reads the tracks the prediction in force was made from, not the
     # tracker's latest (which move on with every frame after the request at 2.0 s).
-    simulator.AdvanceTo(2.3)
+    simulator.AdvanceTo(2.0 + DECLARED_LATENCY + 0.1)
     memory = predictor.memory(predictor.GetMyContextFromRoot(simulator.get_context()))
     occupancy = perception.occupancy
     root = simulator.get_context()
@@ -273,10 +274,14 @@ def test_pss_no_conformal_wires_camera_tracker_and_world_model():
     episode = build_episode(case_by_id("ceiling_03"), "pss_no_conformal")
     assert episode.parts.perception.camera is not None
     simulator = Simulator(episode.diagram)
-    simulator.AdvanceTo(2.05)
+    # Answers asked at 1 s and 2 s come into force after the declared latency.
+    simulator.AdvanceTo(2.0 + DECLARED_LATENCY + 0.05)
     predictor = episode.parts.perception.predictor
     assert predictor.predictor.name == "world_model"
     memory = predictor.memory(predictor.GetMyContextFromRoot(simulator.get_context()))
     assert memory.requests == 2 and memory.accepted == 2, memory.last_reason
+    assert memory.active.t_k == pytest.approx(2.0)
     event = memory.active.event("panel")
-    assert event.mechanism == "supported", "a level, hanging panel at 2 s is read as supported"
+    assert (event.attachment_state, event.mechanism) == ("uncertain", "free_fall"), (
+        "a level, hanging panel at 2 s may yet fall (the release prior's level window)"
+    )

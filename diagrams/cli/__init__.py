@@ -27,7 +27,7 @@ COMMANDS = {
     "plot": ("plot", "plot an episode trace written by `episode --trace`"),
     "bench": (
         "bench",
-        "benchmarks that print figures (locomotion, filter, startup, parser, resume)",
+        "benchmarks that print figures (locomotion, filter, startup, parser, resume, tracking)",
     ),
 }
 """Subcommands: their module in this package and one line of help."""
@@ -120,6 +120,135 @@ def say(args: argparse.Namespace, text: str) -> None:
 def add_json(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--json", action="store_true", help="print only one JSON document on stdout"
+    )
+
+
+PREDICTORS = ("world_model", "vlm", "replay")
+"""``--predictor``: the backend the PSS methods ask (the world model, the paper's VLM from a
+local checkpoint, or the answers of a response log)."""
+
+
+def add_predictor(parser: argparse.ArgumentParser) -> None:
+    """``--predictor``, ``--checkpoint``, ``--responses`` and ``--max-new-tokens``."""
+    from pss_drake.predictors.vlm import DEFAULT_MAX_NEW_TOKENS
+
+    parser.add_argument(
+        "--predictor",
+        choices=PREDICTORS,
+        default="world_model",
+        help="the backend pss and pss_no_conformal ask: world_model (default), vlm (a local"
+        " checkpoint, --checkpoint DIR) or replay (recorded answers, --responses FILE)",
+    )
+    parser.add_argument(
+        "--checkpoint",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="with --predictor vlm: the local checkpoint folder (e.g. Code-as-World-VL-9B);"
+        " loaded offline, safetensors only",
+    )
+    parser.add_argument(
+        "--responses",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="with --predictor replay: the response log to replay; with --predictor vlm:"
+        " append every raw answer to this log",
+    )
+    parser.add_argument(
+        "--max-new-tokens",
+        type=positive_int,
+        default=None,
+        help=f"with --predictor vlm: new tokens per model call (default {DEFAULT_MAX_NEW_TOKENS})",
+    )
+
+
+def predictor_spec(args: argparse.Namespace, *, default_log: Path | None = None):
+    """The backend spec ``--predictor`` chooses (None: ``world_model``, each method's own);
+    :class:`CliError` for a missing checkpoint folder or response log, or flags of another
+    backend. ``default_log``: where ``vlm`` logs without ``--responses``."""
+    from pss_drake.diagrams.methods import Replay, Vlm
+    from pss_drake.predictors.vlm import CheckpointError, check_checkpoint
+
+    chosen = args.predictor
+    given = {
+        "--checkpoint": args.checkpoint is not None,
+        "--responses": args.responses is not None,
+        "--max-new-tokens": args.max_new_tokens is not None,
+    }
+    fits = {
+        "world_model": (),
+        "vlm": ("--checkpoint", "--responses", "--max-new-tokens"),
+        "replay": ("--responses",),
+    }[chosen]
+    stray = [flag for flag, on in given.items() if on and flag not in fits]
+    if stray:
+        raise CliError(f"{', '.join(stray)} does not go with --predictor {chosen}")
+    if chosen == "world_model":
+        return None
+    if chosen == "vlm":
+        if args.checkpoint is None:
+            raise CliError("--predictor vlm needs --checkpoint DIR, a local checkpoint folder")
+        checkpoint = args.checkpoint.expanduser().absolute()
+        try:
+            check_checkpoint(checkpoint)
+        except (FileNotFoundError, CheckpointError) as error:
+            raise CliError(str(error)) from None
+        log = args.responses if args.responses is not None else default_log
+        if log is not None:
+            log = log.expanduser().absolute()
+            writable_folder(log.parent)
+        options = {} if args.max_new_tokens is None else {"max_new_tokens": args.max_new_tokens}
+        return Vlm(str(checkpoint), log=None if log is None else str(log), **options)
+    if args.responses is None:
+        raise CliError("--predictor replay needs --responses FILE, a response log")
+    from pss_drake.predictors.base import read_responses
+
+    log = args.responses.expanduser().absolute()
+    try:
+        read_responses(log)
+    except (FileNotFoundError, ValueError) as error:
+        raise CliError(str(error)) from None
+    return Replay(str(log))
+
+
+def with_predictor(specs: list, predictor) -> list:
+    """``specs`` (MethodSpecs) with ``predictor`` in place of the backend of every method
+    that asks an unprivileged one (pss, pss_no_conformal); ``predictor`` None leaves them as
+    they are. :class:`CliError` if none asks one."""
+    if predictor is None:
+        return list(specs)
+    from dataclasses import replace
+
+    def asks(spec) -> bool:
+        backend = getattr(spec.occupancy, "predictor", None)
+        return backend is not None and not backend.privileged
+
+    if not any(asks(s) for s in specs):
+        from pss_drake.diagrams.methods import METHODS
+
+        asking = ", ".join(n for n, s in METHODS.items() if asks(s))
+        names = ", ".join(s.name for s in specs)
+        raise CliError(f"--predictor: {names} ask(s) no predictor ({asking} do)")
+    return [
+        replace(s, occupancy=replace(s.occupancy, predictor=predictor)) if asks(s) else s
+        for s in specs
+    ]
+
+
+def shipped_calibration_note(specs: list, predictor, calibration) -> str | None:
+    """A note for a run of ``predictor`` with the shipped calibration (made from world-model
+    answers, so its margin is not calibrated for another backend); None when there is none
+    to give."""
+    if predictor is None or calibration is not None:
+        return None
+    shipped = [s.name for s in specs if s.calibrated and s.occupancy.predictor == predictor]
+    if not shipped:
+        return None
+    return (
+        f"note: {', '.join(shipped)} use(s) the shipped calibration, made from world-model"
+        " answers; for a margin calibrated to this backend, run `pss-drake calibrate"
+        " --predictor ...` and pass its file with --calibration"
     )
 
 

@@ -3,6 +3,17 @@
 By default the episodes are the 30 committed base cases × 5 poses. ``--case-seed S`` generates
 30 fresh ones instead; seeds the calibration trajectories or the world model's prior drew
 cases from are refused, and so is a results folder of another seed's cases.
+
+``--predictor vlm --checkpoint DIR`` runs the PSS methods with the paper's VLM from a local
+checkpoint folder (offline) instead of the world model; the paper's benchmark with it is::
+
+    pss-drake benchmark --methods pss --predictor vlm \\
+        --checkpoint ~/models/Code-as-World-VL-9B --out out/vlm
+
+Every raw answer is appended to ``OUT/responses.jsonl`` (or ``--responses FILE``), and
+``--predictor replay --responses FILE`` runs the same episodes again from it without the
+model. Rows record the backend (``predictor``); a folder of rows run with another is refused.
+One worker is the setting for one GPU (each worker process loads its own copy of the model).
 """
 
 from __future__ import annotations
@@ -11,7 +22,22 @@ import argparse
 import time
 from pathlib import Path
 
-from . import CliError, add_json, emit, non_negative_int, positive_int, say, writable_folder
+from . import (
+    CliError,
+    add_json,
+    add_predictor,
+    emit,
+    non_negative_int,
+    positive_int,
+    predictor_spec,
+    say,
+    shipped_calibration_note,
+    with_predictor,
+    writable_folder,
+)
+
+RESPONSES_FILE = "responses.jsonl"
+"""Where ``--predictor vlm`` logs every raw answer in the results folder by default."""
 
 POSES = 5
 
@@ -22,6 +48,30 @@ def poses(text: str) -> int:
     if value > POSES:
         raise argparse.ArgumentTypeError(f"a case has {POSES} pose variations, got {value}")
     return value
+
+
+def non_negative_float(text: str) -> float:
+    value = float(text)
+    if not (value >= 0.0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
+    return value
+
+
+def with_latency(specs: list, latency: float) -> list:
+    """``specs`` with ``latency`` declared by every method whose answers come in with one (the
+    PSS methods); :class:`CliError` if none does."""
+    from dataclasses import replace
+
+    if not any(hasattr(s.occupancy, "latency") for s in specs):
+        raise CliError(
+            "--latency: none of the methods asks a predictor (pss and pss_no_conformal do)"
+        )
+    return [
+        replace(s, occupancy=replace(s.occupancy, latency=latency))
+        if hasattr(s.occupancy, "latency")
+        else s
+        for s in specs
+    ]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -57,6 +107,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--ray-address", default=None, help="an existing Ray cluster (default: start a local one)"
     )
     parser.add_argument("--out", type=Path, required=True, help="results folder")
+    parser.add_argument(
+        "--latency",
+        type=non_negative_float,
+        default=None,
+        metavar="S",
+        help="how long after its request a PSS answer comes into force, s (default: the"
+        " declared latency, the world model's measured p99 rounded up); a slower predictor's",
+    )
+    add_predictor(parser)
     add_json(parser)
 
 
@@ -69,7 +128,7 @@ def main(args: argparse.Namespace) -> int:
         configurations,
         run_batch,
     )
-    from pss_drake.diagrams.methods import METHODS
+    from pss_drake.diagrams.methods import METHODS, Vlm
     from pss_drake.scenarios.registry import SCENARIOS
 
     try:
@@ -83,13 +142,19 @@ def main(args: argparse.Namespace) -> int:
             known = ", ".join([*SCENARIOS, *(c.case_id for c in cases)])
             raise CliError(f"unknown cases {sorted(unknown)}; known: {known}")
         cases = [c for c in cases if c.case_id in wanted or c.scenario in wanted]
-    specs = [METHODS[m] for m in dict.fromkeys(args.methods)]
+    predictor = predictor_spec(args, default_log=args.out / RESPONSES_FILE)
+    specs = with_predictor([METHODS[m] for m in dict.fromkeys(args.methods)], predictor)
+    if args.latency is not None:
+        specs = with_latency(specs, args.latency)
     if args.calibration is not None:
         if not any(s.calibrated for s in specs):
             calibrated = ", ".join(n for n, s in METHODS.items() if s.calibrated)
             raise CliError(f"--calibration: none of {args.methods} uses one ({calibrated} do)")
         calibration_file(args.calibration)  # a bad file stops here, not in every episode
     writable_folder(args.out)
+    note = shipped_calibration_note(specs, predictor, args.calibration)
+    if note:
+        say(args, note)
     configs = configurations(cases, specs, poses=args.poses, calibration=args.calibration)
     check_calibrations(configs)  # a calibration that does not fit a scene stops the run here
     start = time.perf_counter()
@@ -114,6 +179,8 @@ def main(args: argparse.Namespace) -> int:
         f"{method}: unavailable, recorded as n/a rows: {reason}"
         for method, reason in counts["unavailable_reasons"].items()
     ]
+    if isinstance(predictor, Vlm) and predictor.log is not None:
+        lines.append(f"raw VLM answers appended to {predictor.log}")
     lines.append(f"summarize with: pss-drake summarize {args.out}")
     if args.json:
         for line in lines:

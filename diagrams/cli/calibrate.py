@@ -1,5 +1,11 @@
 """``pss-drake calibrate``: calibration trajectories, the conformal calibration set and its
-held-out coverage (:func:`pss_drake.diagrams.calibration.calibrate`)."""
+held-out coverage (:func:`pss_drake.diagrams.calibration.calibrate`).
+
+``--predictor vlm --checkpoint DIR`` calibrates the paper's VLM (a local checkpoint folder,
+offline) instead of the world model, e.g. ``pss-drake calibrate --predictor vlm --checkpoint
+~/models/Code-as-World-VL-9B --dir out/calibration-vlm``; its raw answers go to
+``DIR/responses.jsonl`` (or ``--responses FILE``). Use a ``--dir`` per backend.
+"""
 
 from __future__ import annotations
 
@@ -7,7 +13,20 @@ import argparse
 import math
 from pathlib import Path
 
-from . import CliError, add_json, emit, non_negative_int, positive_int, probability, say
+from . import (
+    CliError,
+    add_json,
+    add_predictor,
+    emit,
+    non_negative_int,
+    positive_int,
+    predictor_spec,
+    probability,
+    say,
+)
+
+RESPONSES_FILE = "responses.jsonl"
+"""Where ``--predictor vlm`` logs every raw answer in the trajectory folder by default."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -62,12 +81,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         " default), or pss running with --calibration FILE in the loop, for --coverage of FILE"
         " where it is used (use a --dir of its own)",
     )
+    add_predictor(parser)
     add_json(parser)
 
 
 def _text(figures: dict) -> str:
     q = figures["q_hat"]
-    lines = [f"calibration: {figures['calibration']}"]
+    lines = [f"calibration: {figures['calibration']} (predictor {figures['predictor']})"]
     lines.append(
         f"q_hat = {q:.3f} (joint; delta {figures['delta']}, N_cal {figures['n_cal']}, "
         f"N_train {sum(figures['n_train'].values())})"
@@ -85,7 +105,8 @@ def _text(figures: dict) -> str:
         lines.append(f"  invalid answers {figures['invalid_answers']} of {figures['answers']}")
     if "coverage" in figures:
         lines.append(
-            f"held-out trajectories run by {figures['coverage_policy']}; coverage of the entries"
+            f"held-out trajectories run by {figures['coverage_policy']} asking"
+            f" {figures['coverage_predictor']}; coverage of the entries"
             " before the robot's first hazard contact"
         )
         for k, c in figures["coverage"].items():
@@ -112,6 +133,7 @@ def main(args: argparse.Namespace) -> int:
     if args.calibration is not None and not args.calibration.is_file():
         raise CliError(f"no calibration file {args.calibration}")
     writable_folder(args.dir)
+    predictor = predictor_spec(args, default_log=args.dir / RESPONSES_FILE)
     if args.out is not None:
         writable_folder(args.out.parent)
     try:
@@ -128,6 +150,7 @@ def main(args: argparse.Namespace) -> int:
             coverage=args.coverage,
             resplits=args.resplits,
             policy=args.policy,
+            predictor=predictor,
         )
     except ValueError as error:
         raise CliError(str(error)) from None

@@ -1,11 +1,28 @@
-"""``pss-drake episode CASE --method M``: run one episode and print its row."""
+"""``pss-drake episode CASE --method M``: run one episode and print its row.
+
+``--predictor vlm --checkpoint DIR`` runs ``pss`` or ``pss_no_conformal`` with the paper's
+VLM from a local checkpoint folder (offline), e.g.
+``pss-drake episode ceiling_03 --method pss --predictor vlm --checkpoint
+~/models/Code-as-World-VL-9B --responses out/ceiling_03.jsonl``; ``--predictor replay
+--responses FILE`` runs it again from the logged answers, without the model.
+"""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
-from . import CliError, add_json, emit, positive_float, say
+from . import (
+    CliError,
+    add_json,
+    add_predictor,
+    emit,
+    positive_float,
+    predictor_spec,
+    say,
+    shipped_calibration_note,
+    with_predictor,
+)
 
 POSES = 5
 """Pose variations per base case (``--pose`` takes 0 … 4)."""
@@ -64,16 +81,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="simulate the whole horizon even after the goal is reached",
     )
+    add_predictor(parser)
     add_json(parser)
 
 
 def _row_text(row: dict) -> str:
     keys = ("safe", "hazard_contact", "fixed_obstacle_contact", "goal_reached", "time_to_goal")
     keys += ("min_clearance", "first_hazard_contact_time", "sim_time", "realtime_factor")
+    keys += ("predictions",) if "predictions" in row else ()
     width = max(map(len, keys))
-    head = f"{row['case_id']} {row['method']}" + (
-        f" (calibration {row['calibration']})" if row.get("calibration") else ""
-    )
+    notes = [f"{k} {row[k]}" for k in ("predictor", "calibration") if row.get(k)]
+    head = f"{row['case_id']} {row['method']}" + (f" ({', '.join(notes)})" if notes else "")
     return "\n".join([head] + [f"  {k:<{width}} {row.get(k)}" for k in keys])
 
 
@@ -81,9 +99,14 @@ def main(args: argparse.Namespace) -> int:
     from pss_drake.calibration import calibration_file
     from pss_drake.diagrams.episode import build_episode, run_episode
     from pss_drake.diagrams.methods import METHODS
+    from pss_drake.predictors.vlm import CheckpointError
 
     case = known_case(args.case)
-    spec = METHODS[args.method]
+    predictor = predictor_spec(args)
+    [spec] = with_predictor([METHODS[args.method]], predictor)
+    note = shipped_calibration_note([spec], predictor, args.calibration)
+    if note:
+        say(args, note)
     if args.calibration is not None:
         if not spec.calibrated:
             raise CliError(f"--calibration: method {spec.name} uses no conformal calibration")
@@ -97,7 +120,10 @@ def main(args: argparse.Namespace) -> int:
         from pss_drake.systems.meshcat_visualizer import start_meshcat
 
         meshcat = start_meshcat()
-    episode = build_episode(case, spec, pose_index=args.pose, meshcat=meshcat)
+    try:
+        episode = build_episode(case, spec, pose_index=args.pose, meshcat=meshcat)
+    except CheckpointError as error:  # a VLM checkpoint that does not load
+        raise CliError(str(error)) from None
     if episode.visualizer is not None:
         episode.visualizer.start_recording()
     recorder = None

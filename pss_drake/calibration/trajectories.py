@@ -67,7 +67,7 @@ N_TRAIN = 180
 """Training trajectories (sigma) by default: 60 per scenario (how many: docs/experiments.md)."""
 N_TEST = 300
 """Held-out trajectories for coverage by default."""
-TRAJECTORY_FORMAT = 12
+TRAJECTORY_FORMAT = 13
 """Layout of a saved trajectory; files of other formats are refused with a message."""
 
 
@@ -254,18 +254,20 @@ def calibration_from_runs(
     n_cal: int,
     seed0: int = CALIBRATION_SEED,
     delta: float = DELTA,
+    predictor: str = "world_model",
 ) -> CalibrationSet:
     """The calibration set of trajectories ``0 … n_train - 1`` (sigma) and ``n_train …
     n_train + n_cal - 1`` (scores, q_hat) saved in ``directory``: sigma per object and event
     class, each row's largest training error over all its times, one joint q_hat, the entries
-    after the robot's first hazard contact left out of both. Raises ``ValueError`` for a
-    trajectory run with another closed loop than the data policy's."""
+    after the robot's first hazard contact left out of both; ``predictor``: the backend the
+    trajectories asked, as its settings record it. Raises ``ValueError`` for a trajectory run
+    with another closed loop than the data policy's."""
     check_closed_loop(directory, range(n_train + n_cal), TrajectorySpec(0, seed0))
     train, train_meta = gather(directory, range(n_train))
     cal, cal_meta = gather(directory, range(n_train, n_train + n_cal))
     failed = sum(m.get("error") is not None for m in (*train_meta, *cal_meta))
     settings = {
-        "predictor": "world_model",
+        "predictor": predictor,
         "data_policy": DATA_POLICY,
         "first_seed": seed0,
         "n_train": n_train,
