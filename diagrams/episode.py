@@ -434,7 +434,7 @@ def run_episode(
         row["predictor"] = predictor_label(
             getattr(episode.parts.method.occupancy, "predictor", None)
         )
-        row["latency"] = float(episode.parts.method.occupancy.latency)
+        row["latency"] = float(perception.predictor.latency)
     label = episode.parts.method.calibration_label()
     return row if label is None else {**row, "calibration": label}
 

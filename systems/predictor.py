@@ -136,6 +136,11 @@ class EventPredictor(LeafSystem):
     def predictor(self) -> Predictor:
         return self._predictor
 
+    @property
+    def latency(self) -> float:
+        """How long after its request an answer comes into force, s."""
+        return self._latency
+
     def memory(self, context: Context) -> PredictorMemory:
         """The predictor's memory in ``context`` (this system's context)."""
         return context.get_abstract_state(self._memory).get_value()

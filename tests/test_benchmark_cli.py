@@ -198,22 +198,24 @@ def test_episode_refuses_a_calibration_for_a_method_without_one(tmp_path, capsys
     assert "method backup_cbf uses no conformal calibration" in capsys.readouterr().err
 
 
-def test_a_declared_latency_reaches_the_pss_rows_and_a_folder_of_another_is_refused(
-    tmp_path, monkeypatch, capsys
-):
+def test_a_declared_latency_reaches_the_pss_methods_only():
+    from pss_drake.diagrams.cli.benchmark import with_latency
+
+    specs = with_latency([METHODS["pss"], METHODS["backup_cbf"], METHODS["pss_no_conformal"]], 1.5)
+    assert [s.occupancy.latency for s in specs if hasattr(s.occupancy, "latency")] == [1.5, 1.5]
+    assert specs[1] is METHODS["backup_cbf"]
+    assert METHODS["pss"].occupancy.latency != 1.5, "the registry is left as it is"
+
+
+def test_a_folder_of_rows_of_another_latency_is_refused(tmp_path, monkeypatch, capsys):
     ran = _never_run(monkeypatch)
-    argv = ["benchmark", "--methods", "pss", "backup_cbf", "--cases", "stack_00", "--poses"]
-    assert cli([*argv, "1", "--latency", "1.5", "--out", str(tmp_path)]) == 0
-    by_method = {c.method.name: c.method for c in ran}
-    assert by_method["pss"].occupancy.latency == 1.5
-    assert not hasattr(by_method["backup_cbf"].occupancy, "latency")
     row = {"case_id": "stack_00_p0", "base_case": "stack_00", "method": "pss", "latency": 1.5}
     (tmp_path / RESULTS_FILE).write_text(json.dumps({**row, "error": None}) + "\n")
-    capsys.readouterr()
-    assert cli([*argv, "1", "--latency", "0.5", "--out", str(tmp_path)]) == 2
-    assert "another latency (pss rows with latency 1.5 s, this run's 0.5 s)" in (
-        capsys.readouterr().err
-    )
+    argv = ["benchmark", "--methods", "pss", "--cases", "stack_00", "--poses", "1"]
+    assert cli([*argv, "--latency", "0.5", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "another latency (pss rows with latency 1.5 s, this run's 0.5 s)" in err
+    assert not ran
 
 
 @pytest.mark.parametrize("value", ["-1", "inf", "nan"])
