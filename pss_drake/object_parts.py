@@ -14,9 +14,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
+
+from pss_drake._opencv import cv2
 
 if TYPE_CHECKING:
     from pss_drake.segmentation import ObjectModel, SegmentationConfig

@@ -45,10 +45,10 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
-import cv2
 import mujoco
 import numpy as np
 
+from pss_drake._opencv import cv2
 from pss_drake.camera import NO_OBJECT, RgbdFrame, back_project
 from pss_drake.events import Tracks
 from pss_drake.immutable import SharedOnCopy, read_only
