@@ -427,23 +427,17 @@ def _run_locked(configs, out: Path, workers, executor, ray_address, progress) ->
             f" run's come from {sorted(set(seed_of.values()))}; base case ids repeat across"
             " seeds, so use another --out"
         )
-    conflicts = _calibration_conflicts(rows, configs)
-    if conflicts:
-        raise ResultsFolderError(
-            f"{out} holds rows run with another calibration ({'; '.join(conflicts)}); use"
-            " another --out"
-        )
-    conflicts = _predictor_conflicts(rows, configs)
-    if conflicts:
-        raise ResultsFolderError(
-            f"{out} holds rows run with another predictor ({'; '.join(conflicts)}); use"
-            " another --out"
-        )
-    conflicts = _latency_conflicts(rows, configs)
-    if conflicts:
-        raise ResultsFolderError(
-            f"{out} holds rows run with another latency ({'; '.join(conflicts)}); use another --out"
-        )
+    for what, check in (
+        ("calibration", _calibration_conflicts),
+        ("predictor", _predictor_conflicts),
+        ("latency", _latency_conflicts),
+    ):
+        conflicts = check(rows, configs)
+        if conflicts:
+            raise ResultsFolderError(
+                f"{out} holds rows run with another {what} ({'; '.join(conflicts)}); use"
+                " another --out"
+            )
     done = {
         k
         for k, r in _latest(rows).items()

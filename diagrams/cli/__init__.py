@@ -78,6 +78,17 @@ def positive_float(text: str) -> float:
     return value
 
 
+def non_negative_float(text: str) -> float:
+    """An argparse type: a finite number ≥ 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
+    return value
+
+
 def probability(text: str) -> float:
     """An argparse type: a number strictly between 0 and 1."""
     try:
@@ -87,6 +98,10 @@ def probability(text: str) -> float:
     if not 0.0 < value < 1.0:
         raise argparse.ArgumentTypeError(f"must lie strictly between 0 and 1, got {text}")
     return value
+
+
+RESPONSES_FILE = "responses.jsonl"
+"""Where ``--predictor vlm`` logs every raw answer in a command's output folder by default."""
 
 
 def writable_folder(path: Path) -> Path:

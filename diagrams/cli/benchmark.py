@@ -23,10 +23,12 @@ import time
 from pathlib import Path
 
 from . import (
+    RESPONSES_FILE,
     CliError,
     add_json,
     add_predictor,
     emit,
+    non_negative_float,
     non_negative_int,
     positive_int,
     predictor_spec,
@@ -36,9 +38,6 @@ from . import (
     writable_folder,
 )
 
-RESPONSES_FILE = "responses.jsonl"
-"""Where ``--predictor vlm`` logs every raw answer in the results folder by default."""
-
 POSES = 5
 
 
@@ -47,13 +46,6 @@ def poses(text: str) -> int:
     value = positive_int(text)
     if value > POSES:
         raise argparse.ArgumentTypeError(f"a case has {POSES} pose variations, got {value}")
-    return value
-
-
-def non_negative_float(text: str) -> float:
-    value = float(text)
-    if not (value >= 0.0 and value < float("inf")):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
     return value
 
 

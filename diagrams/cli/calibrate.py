@@ -14,6 +14,7 @@ import math
 from pathlib import Path
 
 from . import (
+    RESPONSES_FILE,
     CliError,
     add_json,
     add_predictor,
@@ -24,9 +25,6 @@ from . import (
     probability,
     say,
 )
-
-RESPONSES_FILE = "responses.jsonl"
-"""Where ``--predictor vlm`` logs every raw answer in the trajectory folder by default."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
