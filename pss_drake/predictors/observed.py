@@ -76,9 +76,3 @@ def half_extents(obj: ObjectKnowledge) -> np.ndarray:
         f"{obj.object_id}: the world model rebuilds boxes (3 extents) and spheres (radius),"
         f" got {obj.shape!r} with size {obj.size}"
     )
-
-
-def volume(obj: ObjectKnowledge) -> float:
-    if obj.shape == "sphere":
-        return 4.0 / 3.0 * np.pi * float(obj.size[0]) ** 3
-    return float(np.prod(obj.size))
