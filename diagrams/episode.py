@@ -430,6 +430,7 @@ def run_episode(
             "accepted": memory.accepted,
             "rejected": memory.rejected,
             "overtime": memory.overtime,
+            "busy": memory.busy,
         }
         row["predictor"] = predictor_label(
             getattr(episode.parts.method.occupancy, "predictor", None)

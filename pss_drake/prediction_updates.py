@@ -60,7 +60,8 @@ class PredictorMemory:
     from (the tracker's at its ``t_k``); ``pending``: an answer waiting out the latency,
     active from ``pending_at``, with its ``pending_tracks``; ``frames``: recent
     ``(time, rgb)`` frames, oldest first; counters of requests, acceptances, rejections and
-    answers that came over the backend's time limit (``overtime``, each also invalid);
+    answers that came over the backend's time limit (``overtime``, each also invalid), and
+    request times skipped because the backend was still busy with the last (``busy``);
     ``last_reason``: why the last answer was rejected (empty if accepted).
 
     The occupancy is drawn from ``active`` with ``active_tracks``, as the calibration scores
@@ -80,6 +81,7 @@ class PredictorMemory:
     accepted: int = 0
     rejected: int = 0
     overtime: int = 0
+    busy: int = 0
     last_reason: str = ""
 
     def __deepcopy__(self, memo) -> PredictorMemory:

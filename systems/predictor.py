@@ -42,7 +42,10 @@ class EventPredictor(LeafSystem):
     Each 20 Hz tick (an unrestricted update) keeps the latest ``frames`` RGB images; at each
     request time it builds a :class:`~pss_drake.predictors.base.PredictionRequest` from them
     and the ``tracks`` and asks the backend. With ``latency`` > 0 the answer becomes active
-    that much later, keeping its observation time ``t_k``. Acceptance follows the paper
+    that much later, keeping its observation time ``t_k``; the backend works on one request at
+    a time, so a request time that falls while an answer is still on its way is skipped
+    (counted in ``busy``): a backend slower than ``period`` is asked about once per
+    ``latency``, as a single GPU serving a VLM would be. Acceptance follows the paper
     (:mod:`pss_drake.prediction_updates`): a valid, fresh answer for every object under which
     the current state is recoverable; otherwise the previous one stays while it covers the
     present; with none, the output is an invalid prediction and the robot brakes. An answer
@@ -191,7 +194,9 @@ class EventPredictor(LeafSystem):
                 recoverable=self._recoverable(context, made_from),
                 **review,
             )
-        if self._is_request_time(t):
+        if self._is_request_time(t) and memory.pending is not None:
+            memory = replace(memory, busy=memory.busy + 1)  # still working on the last one
+        elif self._is_request_time(t):
             request = PredictionRequest.of(t, self._knowledge, frames, tracks)
             started = time.perf_counter()
             answer = self._predictor.predict(request)

@@ -150,6 +150,19 @@ def test_latency_delays_activation_and_keeps_t_k():
     assert prediction.valid and prediction.t_k == pytest.approx(1.0)
 
 
+def test_a_backend_slower_than_the_period_is_asked_when_free_and_its_answers_come_into_force():
+    """A 2 s answer with a 1 s period: one request per 2 s, each in force when it arrives
+    (a pending answer is never replaced by a newer request before it is due)."""
+    backend = Scripted()
+    system = _system(backend, latency=2.0)
+    context = _simulate(system, 5.01)
+    assert backend.asked == pytest.approx([1.0, 3.0, 5.0])
+    memory = system.memory(context)
+    assert memory.requests == 3 and memory.busy == 2 and memory.accepted == 2
+    prediction = system.GetOutputPort("prediction").Eval(context)
+    assert prediction.valid and prediction.t_k == pytest.approx(3.0)
+
+
 def _tracks_at(t):
     track = ObjectTrack("box", np.array([t]), np.zeros((1, 3)), np.ones(3), np.zeros(3), True, t)
     return Tracks(t, (track,))

@@ -117,6 +117,7 @@ def test_vlm_episode_with_random_weights_brakes_and_counts_invalid_answers(check
         "accepted": 0,
         "rejected": len(REQUEST_TIMES),
         "overtime": 0,
+        "busy": 0,
     }
     assert row["safe"] and not row["hazard_contact"] and not row["fixed_obstacle_contact"]
     assert moved < STANDS_STILL, f"a robot without a valid prediction moved {moved:.2f} m"
