@@ -249,6 +249,19 @@ class SceneKnowledge:
             ),
         )
 
+    def interchangeable(self) -> tuple[tuple[str, ...], ...]:
+        """The groups of two or more objects the contract cannot tell apart: the same shape
+        class, size (to 1 µm), radius, material class and hazard. Nothing a predictor is told
+        says which of them is which (four wooden dominoes of one size), so a perceiving tracker
+        names them in the order it first sees them, and the calibration scores such a group
+        without regard to which id went with which object
+        (:func:`~pss_drake.calibration.records.trajectory_errors`)."""
+        groups: dict[tuple, list[str]] = {}
+        for o in self.objects:
+            key = (o.shape, tuple(round(v, 6) for v in o.size), round(o.radius, 6))
+            groups.setdefault((*key, o.material, o.hazard), []).append(o.object_id)
+        return tuple(tuple(ids) for ids in groups.values() if len(ids) > 1)
+
     def to_dict(self) -> dict[str, Any]:
         return {"scenario": self.scenario, "objects": [o.to_dict() for o in self.objects]}
 

@@ -15,12 +15,13 @@ from pss_drake.calibration.records import (
     RecordingPredictor,
     answers_from_json,
     answers_to_json,
+    match_interchangeable,
     object_truth,
     trajectory_classes,
     trajectory_errors,
 )
 from pss_drake.events import EventPrediction, ObjectEvent, ObjectTrack, Tracks
-from pss_drake.knowledge import ObjectKnowledge
+from pss_drake.knowledge import ObjectKnowledge, SceneKnowledge
 from pss_drake.mujoco_world import INTEGRATION
 from pss_drake.predictors.base import PredictionRequest
 from pss_drake.scenarios.base import SceneObject
@@ -42,6 +43,13 @@ def _track(object_id, centre, t_k):
         np.zeros(3),
         True,
         t_k,
+    )
+
+
+def unseen_track(object_id):
+    """A track with no sample: the tracker has never seen the object."""
+    return ObjectTrack(
+        object_id, np.zeros(0), np.zeros((0, 3)), np.full(3, np.nan), np.zeros(3), False, np.nan
     )
 
 
@@ -145,6 +153,50 @@ def test_error_entries_follow_the_occupancy():
     crate = SceneObject("crate", "crate", 0.3, shape="box", size=(0.4, 0.4, 0.4))
     with pytest.raises(ValueError, match="not in the index set"):
         trajectory_errors(records, truth, [BALL, crate], INDEX)
+
+
+SLABS = tuple(
+    SceneObject(f"slab{i}", f"slab{i}", 0.3, shape="box", size=(0.1, 0.5, 1.0), material="wood")
+    for i in range(3)
+)
+
+
+def test_interchangeable_objects_are_scored_whichever_id_the_tracker_gave_them():
+    """Three slabs the contract cannot tell apart: the tracker named the one at y = 1 slab0
+    and the one at y = 0 slab1 (truly the other way round), and never saw slab2. Each answer
+    is scored against the slab it is matched with, and nothing is claimed for the unseen."""
+    index = IndexSet(tuple(o.object_id for o in SLABS), np.array([1.0]), [0.5, 1.0], 2.0)
+    still = _rows(0.0)
+    centres = {"slab0": (0.0, 1.0, 0.5), "slab1": (0.0, 0.0, 0.5)}
+    events = [ObjectEvent(i, "grounded", "displacement", None, still) for i in centres]
+    events.append(ObjectEvent("slab2", "uncertain", "displacement", None, still))
+    tracks = Tracks(1.0, (*(_track(k, c, 1.0) for k, c in centres.items()), unseen_track("slab2")))
+    record = PredictionRecord(1.0, EventPrediction(1.0, tuple(events)), tracks, 0.0)
+    ids = ("slab0", "slab1", "slab2")
+    truth = _truth([[0.0, 0.05], [0.0, 1.0], [3.0, 0.0]], [0.0, 0.0, 0.0], ids=ids)
+    e = trajectory_errors([record], truth, SLABS, index)
+    np.testing.assert_allclose(e[0, 0], [0.0, 0.0])  # slab0's answer holds the slab at y = 1
+    np.testing.assert_allclose(e[1, 0], [0.05, 0.05])
+    assert np.isnan(e[2, 0]).all()
+    # Objects the contract tells apart keep their ids: a ball is not matched with a box.
+    assert SceneKnowledge.of("", [BALL, BOX]).interchangeable() == ()
+    assert SceneKnowledge.of("", SLABS).interchangeable() == (ids,)
+
+
+def test_the_matching_is_one_to_one_and_prefers_covered_entries():
+    predicted = np.array([[[0.0, 0.0]], [[1.0, 0.0]]])
+    has_disk = np.array([[True], [False]])
+    true_xy = np.array([[[1.0, 0.0]], [[0.0, 0.0]]])
+    low = np.ones((2, 1), dtype=bool)
+    # Answer 1 has no disk: whichever object it gets is uncovered, so answer 0 takes the one
+    # it holds exactly, and the two are matched one to one.
+    assert match_interchangeable(predicted, has_disk, true_xy, low, [0, 1], [0, 1]) == {
+        0: 1,
+        1: 0,
+    }
+    assert match_interchangeable(predicted, has_disk, true_xy, low, [], [0, 1]) == {}
+    # With one answer seen, it is matched with the nearest of the group.
+    assert match_interchangeable(predicted, has_disk, true_xy, low, [0], [0, 1]) == {0: 1}
 
 
 def test_answer_classes_follow_the_index_set():

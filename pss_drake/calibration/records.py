@@ -20,13 +20,14 @@ from dataclasses import asdict, dataclass
 
 import mujoco
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 
 from pss_drake.calibration.classes import within_reach
 from pss_drake.calibration.conformal import position_errors
 from pss_drake.calibration.index_set import EVENT_CLASSES, TIME_TOLERANCE, IndexSet, Region
 from pss_drake.calibration.occupancy import answer_classes
 from pss_drake.events import EventPrediction, ObjectEvent, ObjectTrack, Tracks
-from pss_drake.knowledge import ObjectKnowledge
+from pss_drake.knowledge import ObjectKnowledge, SceneKnowledge
 from pss_drake.motion import ForecastError, MotionConfig, disk_nodes, forecast, never_seen
 from pss_drake.mujoco_world import INTEGRATION, geom_aabbs, subtree_geoms
 from pss_drake.predictors.base import PredictionRequest, Predictor
@@ -245,6 +246,16 @@ def trajectory_errors(
     :func:`~pss_drake.calibration.index_set.workspace`), an object truly outside it (no part of
     its footprint within reach of the robot) needs no cover either (0): the guarantee covers
     the robot's workspace.
+
+    Objects the contract cannot tell apart (:meth:`~pss_drake.knowledge.SceneKnowledge.
+    interchangeable`, four dominoes of one size and wood) are scored without regard to which
+    id the tracker gave which: at each ``t_k`` the group's answers for objects seen by then
+    are matched one to one with the group's true objects (:func:`match_interchangeable`),
+    and each answer is scored against the object it is matched with. The occupancy is the
+    union of every object's disks, so a matching under which every answer's disk holds its
+    object still puts every object of the group inside a disk; the score stays a fixed
+    function of (input, answer, truth). A true object left unmatched is one of those never
+    seen, for which nothing is claimed.
     """
     config = config if config is not None else MotionConfig()
     n_obj, n_obs, n_fut = index_set.shape
@@ -255,6 +266,10 @@ def trajectory_errors(
         raise ValueError(f"objects {sorted(unknown)} are not in the index set")
     rows = [index_set.object_ids.index(i) for i in ids]
     truth_col = [truth.object_ids.index(i) for i in ids]
+    groups = [
+        [ids.index(i) for i in group]
+        for group in SceneKnowledge.of("", inventory).interchangeable()
+    ]
     s_nodes = np.concatenate([[0.0], index_set.future_times])
     by_time = {round(r.t_k, 6): r for r in records}
     for o, t_k in enumerate(index_set.observation_times):
@@ -282,18 +297,56 @@ def trajectory_errors(
             for j, f in enumerate(fs or ()):
                 predicted[j] = f.mean_xy[1:]
                 has_disk[j] = disk_nodes(f.low)[1:]
-        e = position_errors(
-            predicted, has_disk, np.swapaxes(true_xy, 0, 1), np.swapaxes(true_low, 0, 1)
-        )
-        errors[rows, o] = 0.0 if whole_plane else e
+        true_xy, true_low = np.swapaxes(true_xy, 0, 1), np.swapaxes(true_low, 0, 1)
+        seen = np.ones(len(ids), dtype=bool)
         if record is not None and not whole_plane:
-            # An object never seen by t_k has no pose and no disk: nothing is claimed for it.
-            unseen = [
-                r for r, i in zip(rows, ids, strict=True) if never_seen(record.tracks.get(i), t_k)
-            ]
-            errors[unseen, o] = np.nan
+            seen = np.array([not never_seen(record.tracks.get(i), t_k) for i in ids])
+            for group in groups:
+                order = match_interchangeable(
+                    predicted, has_disk, true_xy, true_low, [j for j in group if seen[j]], group
+                )
+                true_xy[list(order)], true_low[list(order)] = (
+                    true_xy[list(order.values())],
+                    true_low[list(order.values())],
+                )
+        e = position_errors(predicted, has_disk, true_xy, true_low)
+        errors[rows, o] = 0.0 if whole_plane else e
+        # An object never seen by t_k has no pose and no disk: nothing is claimed for it.
+        errors[[r for r, s in zip(rows, seen, strict=True) if not s], o] = np.nan
         errors[:, o][:, ~present] = np.nan
     return errors
+
+
+MATCH_MISS = 1.0e3
+"""What an entry no radius covers (+inf: the object low where the answer has no disk) costs
+the matching, m: more than any distance in a scene, so the matching avoids it when it can."""
+
+
+def match_interchangeable(
+    predicted: np.ndarray,
+    has_disk: np.ndarray,
+    true_xy: np.ndarray,
+    true_low: np.ndarray,
+    answers: Sequence[int],
+    objects: Sequence[int],
+) -> dict[int, int]:
+    """Which true object each of ``answers`` is scored against: ``{answer: object}``, one to
+    one, over ``objects`` (indices into the first axis of the arrays, laid out as in
+    :func:`trajectory_errors`: ``predicted`` (n, n_fut, 2), ``has_disk`` (n, n_fut),
+    ``true_xy`` (n, n_fut, 2), ``true_low`` (n, n_fut)). The matching minimises the summed
+    error entries (:func:`~pss_drake.calibration.conformal.position_errors`; no entry (NaN)
+    costs 0, an uncovered one :data:`MATCH_MISS`). Ties keep an answer with its own id."""
+    answers, objects = list(answers), list(objects)
+    if not answers:
+        return {}
+    cost = np.zeros((len(answers), len(objects)))
+    for r, a in enumerate(answers):
+        for c, j in enumerate(objects):
+            e = position_errors(predicted[a], has_disk[a], true_xy[j], true_low[j])
+            e = np.where(np.isinf(e), MATCH_MISS, e)
+            cost[r, c] = float(np.nansum(e)) - (1e-9 if a == j else 0.0)
+    chosen_rows, chosen_cols = linear_sum_assignment(cost)
+    return {answers[r]: objects[c] for r, c in zip(chosen_rows, chosen_cols, strict=True)}
 
 
 def trajectory_classes(
