@@ -241,11 +241,13 @@ def test_a_forecast_that_keeps_the_object_out_of_the_workspace_is_away():
     assert answer_classes(PREDICTION, TRACKS, [PANEL, BALL], region=beside) == ["moving", "away"]
     assert answer_classes(PREDICTION, TRACKS, [PANEL, BALL], region=across) == ["moving", "moving"]
     assert answer_classes(PREDICTION, TRACKS, [PANEL, BALL]) == ["moving", "moving"]
-    # Away comes before lost; an object not measured yet stays unseen.
+    # Lost comes before away (where a lost object went is only assumed, so a forecast that
+    # keeps it away is no evidence); an object not measured yet stays unseen.
     ball = TRACKS.get("ball")
     stale = Tracks(T_K, (TRACKS.get("panel"), aged(ball, LOST_AGE + 0.5)))
     assert answer_class(PREDICTION, stale, "ball") == "lost"
-    assert answer_class(PREDICTION, stale, "ball", away=True) == "away"
+    assert answer_class(PREDICTION, stale, "ball", away=True) == "lost"
+    assert answer_class(PREDICTION, TRACKS, "ball", away=True) == "away"
     unseen = Tracks(T_K, (TRACKS.get("panel"), never_seen("ball")))
     assert answer_class(PREDICTION, unseen, "ball", away=True) == "unseen"
     # Seen once (no measured velocity): not away, whatever the forecast says.

@@ -25,7 +25,7 @@ from pss_drake.scenarios.base import SceneObject
 
 STILL_DISTANCE = 0.05
 """A displacement forecast that keeps the object within this of where it is says "still" [m]."""
-CLASS_RULES = 3
+CLASS_RULES = 4
 """Version of the rules :func:`answer_class` files answers by. A saved calibration trajectory
 records it with its classes, and a trajectory filed by other rules is refused (bump this when
 the rules change)."""
@@ -100,13 +100,13 @@ def answer_class(
     prediction was made from). In order:
 
     - ``"unseen"``: the object's track has no sample at or before ``t_k``.
+    - ``"lost"``: a displacement forecast of an object last seen moving (at
+      :data:`LOST_SPEED` or more) more than :data:`LOST_AGE` before ``t_k``, whatever it says
+      (away from the workspace included): where it went since is only assumed.
     - ``"away"``: a displacement forecast that keeps the object out of the robot's workspace
       at every node (``away``, :func:`away_from`), of an object with a measured velocity (two
-      samples or more): its row holds the errors of such answers where the object truly came
-      into the workspace.
-    - ``"lost"``: a displacement forecast of an object last seen moving (at
-      :data:`LOST_SPEED` or more) more than :data:`LOST_AGE` before ``t_k``, whatever it says:
-      where it went since is only assumed.
+      samples or more) and not lost: its row holds the errors of such answers where the
+      object truly came into the workspace.
     - ``"moving"``: a release, a fall, or a displacement beyond :data:`STILL_DISTANCE`.
     - A still answer is ``"doubtful"`` when it is not sure of it (an attachment state outside
       :data:`CONFIDENT_STATES`), when another object has fewer than two samples (no measured
@@ -125,10 +125,10 @@ def answer_class(
     latest = latest_sample(track, t_k)  # index of the latest sample by t_k, -1 for none
     label = event_class(event, latest >= 0)
     if label != "unseen" and event.mechanism == DISPLACEMENT:
-        if away and latest >= 1:
-            return "away"
         if _lost(track, t_k):
             return "lost"
+        if away and latest >= 1:
+            return "away"
     if label != "still":
         return label
     if event.attachment_state not in CONFIDENT_STATES or any(
