@@ -32,6 +32,7 @@ from pss_drake.calibration.conformal import DELTA, N_CAL
 from pss_drake.calibration.index_set import object_index_set
 from pss_drake.calibration.records import (
     TRUTH_PERIOD,
+    ObjectTruth,
     RecordingPredictor,
     answers_to_json,
     object_truth,
@@ -51,6 +52,7 @@ from pss_drake.calibration.trajectories import (
     held_out_scores,
     latency_figures,
     load_trajectory,
+    rescore_trajectory,
     save_trajectory,
     trajectory_case,
     trajectory_path,
@@ -108,11 +110,12 @@ def trajectory_predictor(predictor: Any = None) -> str:
 
 def run_trajectory(
     spec: TrajectorySpec, predictor: Any = None
-) -> tuple[np.ndarray, np.ndarray, dict, str]:
+) -> tuple[np.ndarray, np.ndarray, dict, str, ObjectTruth]:
     """Run one calibration trajectory: its error entries
     (:func:`~pss_drake.calibration.records.trajectory_errors`), the event class of each answer
     (:func:`~pss_drake.calibration.records.trajectory_classes`), metadata, and the answers
-    with what they were made from (:func:`~pss_drake.calibration.records.answers_to_json`).
+    with what they were made from (:func:`~pss_drake.calibration.records.answers_to_json`),
+    and the true object states they were scored against.
     ``predictor``: a backend spec in place of the policy's own world model."""
     case = trajectory_case(spec)
     builder = DiagramBuilder()
@@ -162,7 +165,7 @@ def run_trajectory(
         "invalid": sum(not r.prediction.valid for r in recording.records),
         "error": None,
     }
-    return errors, classes, meta, answers
+    return errors, classes, meta, answers, truth
 
 
 def _run_and_save(
@@ -177,9 +180,9 @@ def _run_and_save(
     for index in indices:
         spec = TrajectorySpec(index, seed0, policy, calibration)
         try:
-            errors, classes, meta, answers = run_trajectory(spec, predictor)
+            errors, classes, meta, answers, truth = run_trajectory(spec, predictor)
         except Exception as error:  # noqa: BLE001 - a failed trajectory is recorded, not dropped
-            errors = classes = answers = None
+            errors = classes = answers = truth = None
             meta = {
                 "index": index,
                 "seed": spec.seed,
@@ -188,7 +191,7 @@ def _run_and_save(
                 "predictor": trajectory_predictor(predictor),
                 "error": "".join(traceback.format_exception(error))[-4000:],
             }
-        save_trajectory(Path(directory), errors, meta, classes, answers)
+        save_trajectory(Path(directory), errors, meta, classes, answers, truth)
         metas.append(meta)
     return metas
 
@@ -217,6 +220,23 @@ def generate(
         return _generate(
             directory, indices, seed0, workers, policy, calibration, progress, predictor
         )
+
+
+def rescore(directory: Path, progress: bool = True) -> dict[str, int]:
+    """Score every trajectory ``directory`` holds again with this code's scoring and class
+    rules, from the answers and truth each recorded
+    (:func:`~pss_drake.calibration.trajectories.rescore_trajectory`): after a change to
+    either, the trajectories need not be run again. Returns the counts of ``rescored`` and
+    ``failed`` (trajectories whose episode raised, left as they are). Raises ``ValueError``
+    for a file that recorded no truth."""
+    from tqdm import tqdm
+
+    paths = sorted((Path(directory) / "trajectories").glob("[0-9]*.npz"))
+    counts = {"rescored": 0, "failed": 0}
+    with FolderLock(Path(directory)):
+        for path in tqdm(paths, desc="rescoring trajectories", disable=not progress):
+            counts["rescored" if rescore_trajectory(path) else "failed"] += 1
+    return counts
 
 
 def check_predictor(directory: Path, indices: Iterable[int], predictor: Any = None) -> None:

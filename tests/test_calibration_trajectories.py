@@ -39,6 +39,7 @@ from pss_drake.calibration.trajectories import (
     held_out_scores,
     latency_figures,
     load_trajectory,
+    rescore_trajectory,
     save_trajectory,
     trajectory_path,
 )
@@ -130,8 +131,11 @@ def test_a_trajectory_file_gives_back_what_was_saved_and_refuses_other_layouts(t
     np.testing.assert_array_equal(got_classes, classes)
     assert meta["format"] == TRAJECTORY_FORMAT and meta["class_rules"] == CLASS_RULES
     assert meta["scenario"] == "stack" and not list(tmp_path.rglob("*.tmp.npz"))
+    with pytest.raises(ValueError, match="did not record its answers and truth"):
+        rescore_trajectory(path)  # saved without its truth: it cannot be scored again
     # A failed trajectory keeps its error and no arrays.
     failed = save_trajectory(tmp_path, None, {"index": 2, "scenario": "dominoes", "error": "boom"})
+    assert rescore_trajectory(failed) is False  # nothing to score
     assert load_trajectory(failed)[:2] == (None, None)
     assert load_trajectory(failed)[2]["error"] == "boom"
 
@@ -352,7 +356,7 @@ def test_calibrate_end_to_end(tmp_path):
     """Six real calibration episodes (two per scenario): three train sigma, three give the
     scores; the file loads, and a broken trajectory scores +inf instead of vanishing."""
     from pss_drake.calibration.records import answers_from_json, trajectory_classes
-    from pss_drake.diagrams.calibration import calibrate
+    from pss_drake.diagrams.calibration import calibrate, rescore
 
     runs, out = tmp_path / "runs", tmp_path / "cal.json"
     figures = calibrate(runs, n_train=3, n_cal=3, workers=1, out=out, progress=False)
@@ -387,10 +391,19 @@ def test_calibrate_end_to_end(tmp_path):
             records, inventory, object_index_set(meta["scenario"]), region=region
         )
         np.testing.assert_array_equal(refiled, classes)
+    # ... and its truth: scored again (after a change to the scoring or the class rules) it
+    # gives back the same errors and classes, without running the episode.
+    saved = [load_trajectory(trajectory_path(runs, i)) for i in range(6)]
+    assert rescore(runs, progress=False) == {"rescored": 6, "failed": 0}
+    for i, (errors, classes, _) in enumerate(saved):
+        again = load_trajectory(trajectory_path(runs, i))
+        np.testing.assert_array_equal(again[0], errors)
+        np.testing.assert_array_equal(again[1], classes)
     report = coverage_of_held_out(cal, held_out_scores(runs, cal, range(3, 6)))
     assert report.overall.n == 3 and report.overall.covered == 3  # q_hat = inf covers all
     # A failed trajectory is kept and scores +inf.
     save_trajectory(runs, None, {"index": 5, "scenario": "dominoes", "error": "boom"})
+    assert rescore(runs, progress=False) == {"rescored": 5, "failed": 1}
     broken = calibration_from_runs(runs, n_train=3, n_cal=3)
     assert np.isinf(broken.scores["dominoes"]).all()
     assert broken.settings["failed_trajectories"] == 1

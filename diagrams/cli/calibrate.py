@@ -79,6 +79,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         " default), or pss running with --calibration FILE in the loop, for --coverage of FILE"
         " where it is used (use a --dir of its own)",
     )
+    parser.add_argument(
+        "--rescore",
+        action="store_true",
+        help="first score every trajectory DIR holds again from the answers and truth it"
+        " recorded, with this code's scoring and class rules (after a change to either; no"
+        " episode runs again)",
+    )
     add_predictor(parser)
     add_json(parser)
 
@@ -124,7 +131,7 @@ def _text(figures: dict) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
-    from pss_drake.diagrams.calibration import calibrate
+    from pss_drake.diagrams.calibration import calibrate, rescore
 
     from . import writable_folder
 
@@ -135,6 +142,10 @@ def main(args: argparse.Namespace) -> int:
     if args.out is not None:
         writable_folder(args.out.parent)
     try:
+        if args.rescore:
+            counts = rescore(args.dir, progress=not args.json)
+            done, failed = counts["rescored"], counts["failed"]
+            say(args, f"rescored {done} trajectories ({failed} failed runs left as they are)")
         figures = calibrate(
             args.dir,
             n_train=args.n_train,

@@ -25,6 +25,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -47,6 +48,9 @@ from pss_drake.scenarios import registry
 from pss_drake.scenarios.base import N_POSES, CaseSpec
 from pss_drake.scenarios.registry import SCENARIOS
 
+if TYPE_CHECKING:
+    from pss_drake.calibration.records import ObjectTruth
+
 CALIBRATION_SEED = 100
 """First seed of the calibration cases (the benchmark's committed cases use
 :data:`~pss_drake.scenarios.registry.CASE_SEED`)."""
@@ -67,7 +71,7 @@ N_TRAIN = 180
 """Training trajectories (sigma) by default: 60 per scenario (how many: docs/experiments.md)."""
 N_TEST = 300
 """Held-out trajectories for coverage by default."""
-TRAJECTORY_FORMAT = 13
+TRAJECTORY_FORMAT = 14
 """Layout of a saved trajectory; files of other formats are refused with a message."""
 
 
@@ -134,21 +138,64 @@ def save_trajectory(
     meta: dict,
     classes: np.ndarray | None = None,
     answers: str | None = None,
+    truth: ObjectTruth | None = None,
 ) -> Path:
-    """Save one trajectory in one step (``errors``, ``classes`` and ``answers`` None for a
-    failed one); ``answers`` is :func:`~pss_drake.calibration.records.answers_to_json` of its
-    run."""
+    """Save one trajectory in one step (``errors``, ``classes``, ``answers`` and ``truth``
+    None for a failed one); ``answers`` is
+    :func:`~pss_drake.calibration.records.answers_to_json` of its run and ``truth`` the true
+    object states it was scored against, so that :func:`rescore_trajectory` can score it
+    again after a change to the scoring or the class rules without running the episode."""
     path = trajectory_path(directory, meta["index"])
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".tmp.npz")
     array = np.zeros(0) if errors is None else errors.astype(np.float32)
     labels = np.zeros(0, dtype=np.int8) if classes is None else classes.astype(np.int8)
     meta = {**meta, "format": TRAJECTORY_FORMAT, "class_rules": CLASS_RULES}
+    states = {}
+    if truth is not None:
+        meta["truth_ids"] = list(truth.object_ids)
+        states = {"truth_times": truth.times, "truth_xy": truth.xy, "truth_lowest": truth.lowest}
     np.savez_compressed(
-        tmp, errors=array, classes=labels, meta=json.dumps(meta), answers=answers or ""
+        tmp, errors=array, classes=labels, meta=json.dumps(meta), answers=answers or "", **states
     )
     tmp.replace(path)
     return path
+
+
+def rescore_trajectory(path: Path) -> bool:
+    """Score a saved trajectory again with this code's scoring and class rules from the
+    answers and truth it recorded (:func:`save_trajectory`), and save it in this code's
+    format; False (and nothing written) for a failed trajectory. Raises ``ValueError`` for a
+    file that recorded no truth (made before truth was kept: run it again)."""
+    from pss_drake.calibration.records import (  # records needs MuJoCo; only rescoring does
+        ObjectTruth,
+        answers_from_json,
+        trajectory_classes,
+        trajectory_errors,
+    )
+
+    with np.load(path) as f:
+        meta = json.loads(str(f["meta"]))
+        if meta.get("error"):
+            return False
+        if "truth_xy" not in f.files or not str(f["answers"]):
+            raise ValueError(
+                f"{path} did not record its answers and truth, so it cannot be scored again;"
+                " delete the trajectory folder and run `pss-drake calibrate` again"
+            )
+        truth = ObjectTruth(
+            tuple(meta["truth_ids"]),
+            np.asarray(f["truth_times"], dtype=float),
+            np.asarray(f["truth_xy"], dtype=float),
+            np.asarray(f["truth_lowest"], dtype=float),
+        )
+        answers = str(f["answers"])
+    records, inventory, region = answers_from_json(answers)
+    index_set = object_index_set(meta["scenario"])
+    errors = trajectory_errors(records, truth, inventory, index_set, region=region)
+    classes = trajectory_classes(records, inventory, index_set, region=region)
+    save_trajectory(path.parent.parent, errors, meta, classes, answers, truth)
+    return True
 
 
 def load_trajectory(path: Path) -> tuple[np.ndarray | None, np.ndarray | None, dict]:
