@@ -95,3 +95,18 @@ def test_a_broken_cases_file_is_a_one_line_refusal(monkeypatch, capsys):
     assert main(["cases"]) == 2
     err = capsys.readouterr().err
     assert "cases.json: not valid JSON" in err and len(err.strip().splitlines()) == 1
+
+
+def test_rescoring_a_folder_made_before_truth_was_kept_is_a_one_line_refusal(capsys, tmp_path):
+    import numpy as np
+
+    from pss_drake.calibration.index_set import object_index_set
+    from pss_drake.calibration.trajectories import save_trajectory
+
+    layout = object_index_set("ceiling")
+    meta = {"index": 0, "scenario": "ceiling", "first_hazard_contact_time": None}
+    save_trajectory(tmp_path, np.zeros(layout.shape), meta, np.zeros(layout.shape[:2]), "[]")
+    assert main(["calibrate", "--dir", str(tmp_path), "--rescore", "--json"]) == 2
+    err = capsys.readouterr().err
+    assert "did not record its answers and truth" in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1, err
