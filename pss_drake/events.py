@@ -36,6 +36,9 @@ RELEASE_WINDOW = 8.0
 """Release intervals lie in [0, 8] s after the observation (the forecast horizon)."""
 DISPLACEMENT_DT = (0.5, 1.0, 1.5, 2.0, 2.5)
 """The dt grid of a displacement forecast, s after the observation."""
+SAME_TIME = 1e-6
+"""A track sample within this of ``t_k`` counts as taken at ``t_k`` [s] (frame times are
+multiples of the camera's 0.05 s period up to rounding; a later sample is 0.05 s later)."""
 MAX_SPEED = 8.0
 """A displacement forecast implying a faster move between knots is rejected, m/s."""
 DT_TOLERANCE = 1e-6

@@ -63,6 +63,7 @@ import numpy as np
 from pss_drake.events import (
     DISPLACEMENT,
     DISPLACEMENT_DT,
+    SAME_TIME,
     EventPrediction,
     ObjectEvent,
     ObjectTrack,
@@ -80,8 +81,6 @@ N_RELEASE = 17
 """Release-time hypotheses evenly spaced in a release interval (authors)."""
 TIME_DECIMALS = 9
 """Future times are rounded to this many decimals when grids are merged (1 ns)."""
-_SAME_TIME = 1e-6
-"""A track sample within this of ``t_k`` counts as taken at ``t_k`` [s]."""
 
 
 class ForecastError(ValueError):
@@ -283,7 +282,7 @@ def latest_sample(track: ObjectTrack, t_k: float) -> int:
     """Index of the track's latest sample at or before ``t_k`` (samples later than a
     prediction are not what it saw); -1 without one."""
     times = np.asarray(track.times, dtype=float)
-    return int(np.searchsorted(times, t_k + _SAME_TIME, side="right")) - 1
+    return int(np.searchsorted(times, t_k + SAME_TIME, side="right")) - 1
 
 
 def centre_at(track: ObjectTrack, t_k: float, max_age: float | None = None) -> np.ndarray | None:

@@ -6,12 +6,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from pss_drake.events import DISPLACEMENT_DT, ObjectTrack
+from pss_drake.events import DISPLACEMENT_DT, SAME_TIME, ObjectTrack
 from pss_drake.knowledge import ObjectKnowledge
 from pss_drake.predictors.base import PredictionRequest
-
-SAME_TIME = 1e-9
-"""Track samples up to this after ``t_k`` count as at ``t_k``, s."""
 
 
 class PredictionFailure(ValueError):

@@ -46,7 +46,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from pss_drake.events import DISPLACEMENT_DT
+from pss_drake.events import DISPLACEMENT_DT, SAME_TIME
 from pss_drake.knowledge import MATERIALS, ObjectKnowledge, volume
 from pss_drake.motion import (
     MotionConfig,
@@ -57,7 +57,6 @@ from pss_drake.motion import (
 )
 from pss_drake.predictors.base import PredictionRequest
 from pss_drake.predictors.observed import (
-    SAME_TIME,
     PredictionFailure,
     half_extents,
     observed,
