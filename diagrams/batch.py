@@ -314,63 +314,62 @@ def _ray_on_loopback() -> None:
     constants.ENABLE_RAY_CLUSTER = False
 
 
-def _calibration_conflicts(rows: list[dict], configs: list[Configuration]) -> list[str]:
-    """The calibrated methods whose rows in a folder were run with another calibration than
-    these configurations' (rows of older versions, without the field, are not judged)."""
-    specs = {c.method.name: c.method for c in configs if c.method.calibrated}
-    wanted = {name: spec.calibration_label() for name, spec in specs.items()}
-    held = {
-        (r["method"], r["calibration"])
-        for r in rows
-        if r.get("method") in wanted and "calibration" in r
-    }
-    return sorted(
-        f"{method} rows with {label}, this run's {wanted[method]}"
-        for method, label in held
-        if label != wanted[method]
-    )
-
-
 def _predictor_of(spec: MethodSpec) -> str | None:
     """The ``predictor`` a row of ``spec`` records (None for a method without a backend)."""
     return predictor_label(getattr(spec.occupancy, "predictor", None))
 
 
-def _predictor_conflicts(rows: list[dict], configs: list[Configuration]) -> list[str]:
-    """The methods whose rows in a folder were run with another predictor backend than these
-    configurations' (a row without the field, of an older version, ran the registered
-    method's backend)."""
-    wanted = {c.method.name: _predictor_of(c.method) for c in configs}
-    held = set()
-    for r in rows:
-        name = r.get("method")
-        if wanted.get(name) is None:
-            continue
-        default = _predictor_of(METHODS[name]) if name in METHODS else None
-        label = r.get("predictor", default)
-        if label is not None and label != wanted[name]:
-            held.add((name, label))
-    return sorted(f"{m} rows with predictor {p}, this run's {wanted[m]}" for m, p in held)
+def _row_settings(configs: list[Configuration]) -> dict[str, dict]:
+    """Per setting a row records and a folder must not mix (``calibration``, ``predictor``,
+    ``latency``): what these configurations' rows will record, per method (methods without
+    the setting left out)."""
+    return {
+        "calibration": {
+            c.method.name: c.method.calibration_label() for c in configs if c.method.calibrated
+        },
+        "predictor": {
+            c.method.name: _predictor_of(c.method)
+            for c in configs
+            if _predictor_of(c.method) is not None
+        },
+        "latency": {
+            c.method.name: float(c.method.occupancy.latency)
+            for c in configs
+            if hasattr(c.method.occupancy, "latency")
+        },
+    }
 
 
-def _latency_conflicts(rows: list[dict], configs: list[Configuration]) -> list[str]:
-    """The methods whose rows in a folder were run with another declared latency than these
-    configurations' (a row without the field, of an older version, is not checked)."""
-    wanted = {
-        c.method.name: float(c.method.occupancy.latency)
-        for c in configs
-        if hasattr(c.method.occupancy, "latency")
-    }
-    held = {
-        (r["method"], float(r["latency"]))
-        for r in rows
-        if r.get("method") in wanted and r.get("latency") is not None
-    }
-    return sorted(
-        f"{m} rows with latency {x} s, this run's {wanted[m]} s"
-        for m, x in held
-        if abs(x - wanted[m]) > 1e-9
-    )
+def _recorded(row: dict, setting: str):
+    """What ``row`` records of ``setting``; a row of an older version without the field ran
+    the registered method's backend (``predictor``) and is not judged otherwise (None)."""
+    if setting == "predictor" and "predictor" not in row and row.get("method") in METHODS:
+        return _predictor_of(METHODS[row["method"]])
+    return row.get(setting)
+
+
+def _same(setting: str, a, b) -> bool:
+    return abs(float(a) - float(b)) <= 1e-9 if setting == "latency" else a == b
+
+
+def setting_conflicts(rows: list[dict], configs: list[Configuration]) -> dict[str, list[str]]:
+    """Per setting (:func:`_row_settings`), the methods whose rows in a folder were run with
+    another value of it than these configurations' rows will be, each as
+    ``"METHOD rows with VALUE, this run's VALUE"``; settings without a conflict left out."""
+    out = {}
+    for setting, wanted in _row_settings(configs).items():
+        held = set()
+        for r in rows:
+            name = r.get("method")
+            value = _recorded(r, setting) if name in wanted else None
+            if value is not None and not _same(setting, value, wanted[name]):
+                held.add((name, value))
+        if held:
+            unit = " s" if setting == "latency" else ""
+            out[setting] = sorted(
+                f"{m} rows with {setting} {v}{unit}, this run's {wanted[m]}{unit}" for m, v in held
+            )
+    return out
 
 
 def _base_case(row: dict) -> str | None:
@@ -427,17 +426,10 @@ def _run_locked(configs, out: Path, workers, executor, ray_address, progress) ->
             f" run's come from {sorted(set(seed_of.values()))}; base case ids repeat across"
             " seeds, so use another --out"
         )
-    for what, check in (
-        ("calibration", _calibration_conflicts),
-        ("predictor", _predictor_conflicts),
-        ("latency", _latency_conflicts),
-    ):
-        conflicts = check(rows, configs)
-        if conflicts:
-            raise ResultsFolderError(
-                f"{out} holds rows run with another {what} ({'; '.join(conflicts)}); use"
-                " another --out"
-            )
+    for what, conflicts in setting_conflicts(rows, configs).items():
+        raise ResultsFolderError(
+            f"{out} holds rows run with another {what} ({'; '.join(conflicts)}); use another --out"
+        )
     done = {
         k
         for k, r in _latest(rows).items()
