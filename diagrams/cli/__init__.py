@@ -227,28 +227,34 @@ def predictor_spec(args: argparse.Namespace, *, default_log: Path | None = None)
     return Replay(str(log))
 
 
+def with_occupancy(specs: list, applies, refusal: str, **fields) -> list:
+    """``specs`` (MethodSpecs) with ``fields`` replaced in the occupancy spec of every method
+    ``applies(spec)`` is true of; :class:`CliError` with ``refusal`` if it is true of none."""
+    from dataclasses import replace
+
+    if not any(applies(s) for s in specs):
+        raise CliError(refusal)
+    return [
+        replace(s, occupancy=replace(s.occupancy, **fields)) if applies(s) else s for s in specs
+    ]
+
+
 def with_predictor(specs: list, predictor) -> list:
     """``specs`` (MethodSpecs) with ``predictor`` in place of the backend of every method
     that asks an unprivileged one (pss, pss_no_conformal); ``predictor`` None leaves them as
     they are. :class:`CliError` if none asks one."""
     if predictor is None:
         return list(specs)
-    from dataclasses import replace
+    from pss_drake.diagrams.methods import METHODS
 
     def asks(spec) -> bool:
         backend = getattr(spec.occupancy, "predictor", None)
         return backend is not None and not backend.privileged
 
-    if not any(asks(s) for s in specs):
-        from pss_drake.diagrams.methods import METHODS
-
-        asking = ", ".join(n for n, s in METHODS.items() if asks(s))
-        names = ", ".join(s.name for s in specs)
-        raise CliError(f"--predictor: {names} ask(s) no predictor ({asking} do)")
-    return [
-        replace(s, occupancy=replace(s.occupancy, predictor=predictor)) if asks(s) else s
-        for s in specs
-    ]
+    asking = ", ".join(n for n, s in METHODS.items() if asks(s))
+    names = ", ".join(s.name for s in specs)
+    refusal = f"--predictor: {names} ask(s) no predictor ({asking} do)"
+    return with_occupancy(specs, asks, refusal, predictor=predictor)
 
 
 def shipped_calibration_note(specs: list, predictor, calibration) -> str | None:

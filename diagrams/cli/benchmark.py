@@ -34,6 +34,7 @@ from . import (
     predictor_spec,
     say,
     shipped_calibration_note,
+    with_occupancy,
     with_predictor,
     writable_folder,
 )
@@ -52,18 +53,12 @@ def poses(text: str) -> int:
 def with_latency(specs: list, latency: float) -> list:
     """``specs`` with ``latency`` declared by every method whose answers come in with one (the
     PSS methods); :class:`CliError` if none does."""
-    from dataclasses import replace
-
-    if not any(hasattr(s.occupancy, "latency") for s in specs):
-        raise CliError(
-            "--latency: none of the methods asks a predictor (pss and pss_no_conformal do)"
-        )
-    return [
-        replace(s, occupancy=replace(s.occupancy, latency=latency))
-        if hasattr(s.occupancy, "latency")
-        else s
-        for s in specs
-    ]
+    return with_occupancy(
+        specs,
+        lambda s: hasattr(s.occupancy, "latency"),
+        "--latency: none of the methods asks a predictor (pss and pss_no_conformal do)",
+        latency=latency,
+    )
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
