@@ -301,9 +301,10 @@ def trajectory_errors(
         seen = np.ones(len(ids), dtype=bool)
         if record is not None and not whole_plane:
             seen = np.array([not never_seen(record.tracks.get(i), t_k) for i in ids])
+            scored = true_low & present[None]  # entries past the horizon cost nothing
             for group in groups:
                 order = match_interchangeable(
-                    predicted, has_disk, true_xy, true_low, [j for j in group if seen[j]], group
+                    predicted, has_disk, true_xy, scored, [j for j in group if seen[j]], group
                 )
                 true_xy[list(order)], true_low[list(order)] = (
                     true_xy[list(order.values())],
