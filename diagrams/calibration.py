@@ -48,6 +48,7 @@ from pss_drake.calibration.trajectories import (
     TrajectorySpec,
     calibration_from_runs,
     check_closed_loop,
+    coverage_by_seed,
     coverage_of_held_out,
     held_out_scores,
     latency_figures,
@@ -409,6 +410,13 @@ def calibrate(
         "overall": _coverage_dict(report.overall),
         **{k: _coverage_dict(v) for k, v in report.per_scenario.items()},
     }
+    if policy == DATA_POLICY:
+        # The calibration scores and the held-out ones, per case seed (in-sample for the
+        # former: q_hat was chosen from them).
+        by_seed = coverage_by_seed(directory, made, range(n_train, n_fit + n_test), seed0)
+        figures["coverage_by_seed"] = {
+            str(seed): {"covered": c, "n": n} for seed, (c, n) in by_seed.items()
+        }
     if resplits:
         resplit = resplit_coverage(made.scores, held_out, delta=made.delta, n_resplits=resplits)
         lo, hi = resplit.quantiles()

@@ -34,6 +34,7 @@ from pss_drake.calibration.trajectories import (
     calibration_from_runs,
     censor_after_contact,
     check_closed_loop,
+    coverage_by_seed,
     coverage_of_held_out,
     gather,
     held_out_scores,
@@ -311,6 +312,10 @@ def test_resplit_coverage_is_the_rank_bound_on_average(tmp_path, capsys):
         **{s: 20 for s in SCENARIOS},
     }
     assert figures["latency"]["stack"]["n"] == 30 and figures["held_out"]["answers"] == 60
+    by_seed = figures["coverage_by_seed"]  # trajectories 30-149: seeds 101-104
+    assert list(by_seed) == [str(CALIBRATION_SEED + b) for b in range(1, 5)]
+    held = [v["covered"] for k, v in by_seed.items() if int(k) >= CALIBRATION_SEED + 3]
+    assert sum(held) == fixed.overall.covered
     spread = figures["resplit_coverage"]
     assert spread["resplits"] == 50 and spread["n_cal"] == 60 and spread["n_test"] == 60
     assert spread["p05"] <= spread["mean"] <= spread["p95"]
@@ -327,6 +332,7 @@ def test_resplit_coverage_is_the_rank_bound_on_average(tmp_path, capsys):
     text = capsys.readouterr().out
     assert f"q_hat = {cal.q_hat:.3f} (joint" in text
     assert "coverage of the entries before the robot's first hazard contact" in text
+    assert f"coverage by case seed (calibration, then held out): {CALIBRATION_SEED + 1} " in text
     assert main(argv[:-1] + ["--resplits", "5"]) == 2
     assert "re-splits need the held-out coverage" in capsys.readouterr().err
 
@@ -346,6 +352,11 @@ def test_held_out_coverage_counts_the_scores_within_the_joint_q_hat(tmp_path):
     assert report.overall.covered == sum(c.covered for c in report.per_scenario.values())
     # Only the scenarios held out are reported.
     assert set(held_out_scores(tmp_path, cal, [90, 91])) == {"ceiling", "stack"}
+    # Per case seed: trajectories 90-119 share the fourth seed, 120-149 the fifth.
+    by_seed = coverage_by_seed(tmp_path, cal, range(90, 150), CALIBRATION_SEED)
+    assert list(by_seed) == [CALIBRATION_SEED + 3, CALIBRATION_SEED + 4]
+    assert sum(c for c, _ in by_seed.values()) == report.overall.covered
+    assert all(n == BLOCK for _, n in by_seed.values())
 
 
 # ----------------------------------------------------------------------------- real episodes

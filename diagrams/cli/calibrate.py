@@ -120,6 +120,11 @@ def _text(figures: dict) -> str:
                 f"coverage {k:9s} {c['covered']}/{c['n']} = {c['rate']:.3f} "
                 f"(95 % Clopper-Pearson [{lo:.3f}, {hi:.3f}])"
             )
+    if "coverage_by_seed" in figures:
+        rates = [
+            f"{seed} {c['covered']}/{c['n']}" for seed, c in figures["coverage_by_seed"].items()
+        ]
+        lines.append("coverage by case seed (calibration, then held out): " + ", ".join(rates))
     if "resplit_coverage" in figures:
         r = figures["resplit_coverage"]
         lines.append(

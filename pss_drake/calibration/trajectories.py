@@ -352,6 +352,24 @@ def held_out_scores(
     return out
 
 
+def coverage_by_seed(
+    directory: Path, calibration: CalibrationSet, indices: Iterable[int], seed0: int
+) -> dict[int, tuple[int, int]]:
+    """Per case seed, ``(covered, n)`` of the trajectories ``indices`` under the
+    calibration's q_hat (each scored on its part's sigma, as :func:`held_out_scores`).
+    Trajectories of one seed share its cases' draw; coverage that drifts across seeds says
+    the seeds' trajectories are not alike, which split-level re-splits cannot show."""
+    by_seed: dict[int, list[int]] = {}
+    for i in indices:
+        by_seed.setdefault(TrajectorySpec(i, seed0).seed, []).append(i)
+    out = {}
+    for seed, members in sorted(by_seed.items()):
+        held = held_out_scores(directory, calibration, members)
+        covered = sum(int(np.count_nonzero(r <= calibration.q_hat)) for r in held.values())
+        out[seed] = (covered, sum(int(r.size) for r in held.values()))
+    return out
+
+
 def coverage_of_held_out(
     calibration: CalibrationSet, held_out: Mapping[str, np.ndarray]
 ) -> CoverageReport:
