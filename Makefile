@@ -61,7 +61,7 @@ benchmark: $(VENV)/.installed assets
 	cp out/benchmark/headline.md docs/benchmark_headline.md
 	cp out/benchmark/safe_rate.png docs/benchmark_safe_rate.png
 
-# The shipped conformal calibration (1480 trajectories, ~35 min on 2 cores) and its coverage.
+# The shipped conformal calibration (1480 trajectories, ~50 min on 2 cores) and its coverage.
 calibrate: $(VENV)/.installed assets
 	MUJOCO_GL=egl $(VENV)/bin/pss-drake calibrate --workers 2 --coverage --resplits 1000 --out models/calibration.json
 
