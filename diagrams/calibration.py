@@ -29,6 +29,7 @@ from pydrake.systems.primitives import LogVectorOutput
 
 from pss_drake.calibration import workspace
 from pss_drake.calibration.conformal import DELTA, N_CAL
+from pss_drake.calibration.files import PER_SCENARIO
 from pss_drake.calibration.index_set import object_index_set
 from pss_drake.calibration.records import (
     TRUTH_PERIOD,
@@ -318,6 +319,7 @@ def calibrate(
     policy: str = DATA_POLICY,
     progress: bool = True,
     predictor: Any = None,
+    quantile: str = PER_SCENARIO,
 ) -> dict:
     """Make a calibration, or check one, and return its figures (``pss-drake calibrate``).
 
@@ -329,8 +331,10 @@ def calibrate(
     scenario and over all; ``resplits`` K > 0 adds the spread of coverage over K random
     re-splits of the calibration and held-out scores (data-policy trajectories only).
     ``predictor``: the backend every trajectory asks (a spec such as
-    :class:`~pss_drake.diagrams.methods.Vlm`; None: the policies' world model). Raises
-    ``ValueError`` for settings that do not fit together."""
+    :class:`~pss_drake.diagrams.methods.Vlm`; None: the policies' world model).
+    ``quantile``: q_hat per scenario (default) or one joint q_hat
+    (:mod:`~pss_drake.calibration.files`). Raises ``ValueError`` for settings that do not fit
+    together."""
     from pss_drake.calibration import load_calibration, save_calibration
     from pss_drake.calibration.conformal import resplit_coverage
 
@@ -360,6 +364,7 @@ def calibrate(
             seed0=seed0,
             delta=delta,
             predictor=trajectory_predictor(predictor),
+            quantile=quantile,
         )
         path = save_calibration(out or Path(directory) / "calibration.json", made)
         latencies = latency_figures(directory, range(n_fit))
@@ -370,6 +375,8 @@ def calibrate(
         "calibration": str(path),
         "predictor": made.settings.get("predictor", "unknown"),
         "q_hat": made.q_hat,
+        "quantile": made.quantile,
+        "q_hat_per_scenario": {k: made.part_q_hat(k) for k in made.parts},
         "n_cal": made.n_cal,
         "n_train": dict(made.n_train),
         "delta": made.delta,
@@ -418,7 +425,13 @@ def calibrate(
             str(seed): {"covered": c, "n": n} for seed, (c, n) in by_seed.items()
         }
     if resplits:
-        resplit = resplit_coverage(made.scores, held_out, delta=made.delta, n_resplits=resplits)
+        resplit = resplit_coverage(
+            made.scores,
+            held_out,
+            delta=made.delta,
+            n_resplits=resplits,
+            per_part=made.quantile == PER_SCENARIO,
+        )
         lo, hi = resplit.quantiles()
         figures["resplit_coverage"] = {
             "resplits": resplits,

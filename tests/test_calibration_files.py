@@ -193,7 +193,10 @@ def _part(raw):
     [
         (lambda r: r.update(version=CALIBRATION_VERSION + 1), "version"),
         (lambda r: r.update(schema="something-else"), "not a calibration file"),
-        (lambda r: r.update(quantile="part"), "quantile 'part'; this code reads joint"),
+        (
+            lambda r: r.update(quantile="part"),
+            "quantile 'part'; this code reads per_scenario and joint",
+        ),
         (lambda r: _part(r)["sigma"].pop(), "shape"),
         (lambda r: _part(r)["sigma"][0][0].__setitem__(0, None), "non-finite"),
         (lambda r: _part(r)["sigma"][0][0].__setitem__(0, 0.01), "sigma must be finite and >="),

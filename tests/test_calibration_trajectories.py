@@ -278,7 +278,29 @@ def test_a_failed_trajectory_scores_inf_instead_of_vanishing(tmp_path):
         assert cal.index_sets[s].object_ids == scenario_index_set(s).object_ids
     assert cal.settings["command"] == (
         f"pss-drake calibrate --n-train 30 --n-cal 30 --seed {CALIBRATION_SEED}"
+        " --quantile per_scenario"
     )
+    # Per scenario (the default), each part's q_hat is its own scores' quantile, and the
+    # failed dominoes trajectory makes only the dominoes' worse; joint: one for all.
+    assert cal.quantile == "per_scenario" and cal.settings["quantile"] == "per_scenario"
+    for s in SCENARIOS:
+        assert cal.part_q_hat(s) == q_hat(cal.scores[s], cal.delta)
+        np.testing.assert_array_equal(cal.part(s).scores, cal.scores[s])
+    joint = calibration_from_runs(tmp_path, n_train=30, n_cal=30, quantile="joint")
+    assert all(joint.part_q_hat(s) == joint.q_hat == cal.q_hat for s in SCENARIOS)
+    # Both kinds survive a file, with the part's q_hat written beside its scores.
+    for made in (cal, joint):
+        path = save_calibration(tmp_path / f"{made.quantile}.json", made)
+        again = load_calibration(path)
+        assert again.quantile == made.quantile
+        assert {s: again.part_q_hat(s) for s in SCENARIOS} == {
+            s: made.part_q_hat(s) for s in SCENARIOS
+        }
+    raw = json.loads((tmp_path / "per_scenario.json").read_text())
+    raw["parts"]["stack"]["q_hat"] = 99.0
+    (tmp_path / "edited.json").write_text(json.dumps(raw))
+    with pytest.raises(CalibrationError, match="states q_hat 99.0"):
+        load_calibration(tmp_path / "edited.json")
 
 
 def test_resplit_coverage_is_the_rank_bound_on_average(tmp_path, capsys):
@@ -293,6 +315,10 @@ def test_resplit_coverage_is_the_rank_bound_on_average(tmp_path, capsys):
     assert report.rates.shape == (400,) and report.n_cal == 60 and report.n_test == 60
     assert np.all((report.rates >= 0.0) & (report.rates <= 1.0))
     assert abs(report.mean - 58 / 61) < 0.01
+    # Each part re-split on its own (a per-scenario calibration): 20 scores each, k = 20.
+    per_part = resplit_coverage(cal.scores, held_out, n_resplits=400, seed=1, per_part=True)
+    assert per_part.n_cal == 60 and per_part.n_test == 60
+    assert abs(per_part.mean - 20 / 21) < 0.015
     lo, hi = report.quantiles()
     assert lo < report.mean < hi and 0.0 < report.below_target < 1.0
     with pytest.raises(CalibrationError, match="re-split"):
@@ -339,7 +365,7 @@ def test_resplit_coverage_is_the_rank_bound_on_average(tmp_path, capsys):
 
 def test_held_out_coverage_counts_the_scores_within_the_joint_q_hat(tmp_path):
     _save_stream(tmp_path, 150, _gamma(4))
-    cal = calibration_from_runs(tmp_path, n_train=30, n_cal=60)
+    cal = calibration_from_runs(tmp_path, n_train=30, n_cal=60, quantile="joint")
     held_out = held_out_scores(tmp_path, cal, range(90, 150))
     for s, r in held_out.items():
         part = cal.part(s)

@@ -29,6 +29,7 @@ from . import (
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from pss_drake.calibration.conformal import DELTA, N_CAL
+    from pss_drake.calibration.files import PER_SCENARIO, QUANTILES
     from pss_drake.calibration.trajectories import (
         CALIBRATION_SEED,
         DATA_POLICY,
@@ -80,6 +81,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         " where it is used (use a --dir of its own)",
     )
     parser.add_argument(
+        "--quantile",
+        choices=QUANTILES,
+        default=PER_SCENARIO,
+        help="q_hat of each scenario's own scores (default: coverage within each scenario) or"
+        " one joint q_hat of all the scores (coverage over their mixture)",
+    )
+    parser.add_argument(
         "--rescore",
         action="store_true",
         help="first score every trajectory DIR holds again from the answers and truth it"
@@ -99,6 +107,9 @@ def _text(figures: dict) -> str:
         if math.isfinite(q)
         else "q_hat = inf: too few calibration trajectories or too many uncovered"
     )
+    if figures.get("quantile") == "per_scenario":
+        own = ", ".join(f"{k} {v:.3f}" for k, v in figures["q_hat_per_scenario"].items())
+        lines.append(f"q_hat per scenario (what the radii use): {own}")
     for k, v in figures["scores_per_part"].items():
         lines.append(f"  {k:9s} {v['n']:4d} scores, median {v['median']}, infinite {v['infinite']}")
     for k, v in figures.get("latency", {}).items():
@@ -165,6 +176,7 @@ def main(args: argparse.Namespace) -> int:
             resplits=args.resplits,
             policy=args.policy,
             predictor=predictor,
+            quantile=args.quantile,
         )
     except ValueError as error:
         raise CliError(str(error)) from None

@@ -227,6 +227,7 @@ def resplit_coverage(
     delta: float = DELTA,
     n_resplits: int = 1000,
     seed: int = 0,
+    per_part: bool = False,
 ) -> ResplitReport:
     """Coverage over re-splits of the calibration and held-out scores.
 
@@ -235,7 +236,11 @@ def resplit_coverage(
     ``calibration_scores``) with the ``held_out`` ones (sigma, from the training trajectories,
     stays fixed), shuffles the pool ``n_resplits`` times, takes the first N_cal of each shuffle
     as the calibration set (one joint q_hat, as the calibration does) and reports the joint
-    coverage of the others."""
+    coverage of the others. ``per_part``: each part is re-split on its own, with its own
+    q_hat, as a per-scenario calibration does (the rates are then over all parts' held-out
+    scores together)."""
+    if per_part:
+        return _resplit_per_part(calibration_scores, held_out, delta, n_resplits, seed)
     names = sorted(set(calibration_scores) | set(held_out))
     own = np.concatenate([np.asarray(calibration_scores.get(n, ()), float) for n in names])
     test = np.concatenate([np.asarray(held_out.get(n, ()), float) for n in names])
@@ -250,3 +255,32 @@ def resplit_coverage(
         limit = q_hat(score[order[:n_cal]], delta)
         rates[k] = float(np.mean(score[order[n_cal:]] <= limit))
     return ResplitReport(rates, n_cal, score.size - n_cal, 1.0 - delta)
+
+
+def _resplit_per_part(
+    calibration_scores: Mapping[str, np.ndarray],
+    held_out: Mapping[str, np.ndarray],
+    delta: float,
+    n_resplits: int,
+    seed: int,
+) -> ResplitReport:
+    names = sorted(set(calibration_scores) | set(held_out))
+    pools = []
+    for n in names:
+        own = np.asarray(calibration_scores.get(n, ()), float)
+        test = np.asarray(held_out.get(n, ()), float)
+        if not 0 < own.size < own.size + test.size:
+            raise CalibrationError(f"part {n!r}: its scores cannot be re-split")
+        pools.append((np.concatenate([own, test]), own.size))
+    rng = np.random.default_rng(seed)
+    rates = np.empty(n_resplits)
+    for k in range(n_resplits):
+        covered = total = 0
+        for score, n_cal in pools:
+            order = rng.permutation(score.size)
+            limit = q_hat(score[order[:n_cal]], delta)
+            covered += int(np.count_nonzero(score[order[n_cal:]] <= limit))
+            total += score.size - n_cal
+        rates[k] = covered / total
+    n_cal = sum(c for _, c in pools)
+    return ResplitReport(rates, n_cal, sum(p.size for p, _ in pools) - n_cal, 1.0 - delta)

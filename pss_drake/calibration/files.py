@@ -1,11 +1,15 @@
-"""Calibrations as values and files: sigma per scenario, the scores and one joint q_hat.
+"""Calibrations as values and files: sigma per scenario, the scores and q_hat.
 
 A :class:`CalibrationSet` calibrates several index sets (one per scenario, its *parts*): each
-calibration trajectory belongs to one part and scores on its part's index set, and the scores
-of all parts give one joint q_hat, so the guarantee holds over the mixture of scenarios the
-trajectories were drawn from. :meth:`CalibrationSet.part` is one scenario's
-:class:`Calibration`. A set is saved as a versioned JSON file (:func:`save_calibration`,
-:func:`load_calibration`); the package ships one (:func:`shipped_calibration`).
+calibration trajectory belongs to one part and scores on its part's index set. With the
+``per_scenario`` quantile (the default of ``pss-drake calibrate``) each part's q_hat is the
+quantile of its own scores, so the guarantee holds within each scenario (group-conditional,
+"Mondrian" split conformal: the scenario is part of what the predictor is told); with
+``joint`` one q_hat of all the parts' scores holds over the mixture of scenarios the
+trajectories were drawn from, and a scenario whose scores run high is covered less than the
+others. :meth:`CalibrationSet.part` is one scenario's :class:`Calibration`. A set is saved
+as a versioned JSON file (:func:`save_calibration`, :func:`load_calibration`); the package
+ships one (:func:`shipped_calibration`).
 """
 
 from __future__ import annotations
@@ -49,6 +53,9 @@ CALIBRATION_VERSION = 8
 versions are refused with a message (``docs/experiments.md`` lists what each changed)."""
 JOINT = "joint"
 """The ``quantile`` field of a calibration file: one q_hat of all the parts' scores."""
+PER_SCENARIO = "per_scenario"
+"""The ``quantile`` field of a calibration file: each part's q_hat of its own scores."""
+QUANTILES = (PER_SCENARIO, JOINT)
 _INF = "inf"
 """+∞ in a calibration file (JSON has no infinity)."""
 SHIPPED_CALIBRATION = "calibration.json"
@@ -143,13 +150,15 @@ class Calibration:
 
 @dataclass(frozen=True, eq=False)
 class CalibrationSet:
-    """Several index sets (``parts``, one per scenario) calibrated with one joint q_hat.
+    """Several index sets (``parts``, one per scenario) and their q_hat (module docstring).
 
     - ``index_sets`` / ``sigma``: per part its index set and sigma table [m].
     - ``scores``: per part the scores of its calibration trajectories (each trajectory
       belongs to one part).
-    - ``q_hat``: the joint quantile of all the scores.
+    - ``q_hat``: the joint quantile of all the scores (reported either way; with
+      ``quantile`` :data:`PER_SCENARIO` each part uses its own, :meth:`part_q_hat`).
     - ``n_train``: per part the training trajectories its sigma came from.
+    - ``quantile``: :data:`PER_SCENARIO` or :data:`JOINT`.
     """
 
     index_sets: Mapping[str, IndexSet]
@@ -160,8 +169,11 @@ class CalibrationSet:
     n_train: Mapping[str, int]
     settings: Mapping[str, Any] = field(default_factory=dict)
     created: Mapping[str, Any] = field(default_factory=dict)
+    quantile: str = JOINT
 
     def __post_init__(self) -> None:
+        if self.quantile not in QUANTILES:
+            raise CalibrationError(f"quantile must be one of {QUANTILES}, got {self.quantile!r}")
         names = tuple(self.index_sets)
         if not names:
             raise CalibrationError("a calibration set needs at least one part")
@@ -171,13 +183,20 @@ class CalibrationSet:
         if set(self.n_train) != set(names):
             raise CalibrationError(f"n_train has parts {tuple(self.n_train)}, expected {names}")
         everything = self.all_scores()
+        expected = q_hat(everything, self.delta)
+        if float(self.q_hat) != expected:
+            raise CalibrationError(
+                f"q_hat {self.q_hat} does not match the scores and delta={self.delta} "
+                f"(the order statistic is {expected})"
+            )
+        joint = self.quantile == JOINT
         parts = {
-            # Validates each part's sigma, and q_hat against all the scores.
+            # Validates each part's sigma, and its q_hat against the scores it is of.
             name: Calibration(
                 index_set=self.index_sets[name],
                 sigma=self.sigma[name],
-                scores=everything,
-                q_hat=self.q_hat,
+                scores=everything if joint else self.scores[name],
+                q_hat=self.q_hat if joint else q_hat(self.scores[name], self.delta),
                 delta=self.delta,
                 n_train=int(self.n_train[name]),
                 settings={**self.settings, "part": name},
@@ -200,8 +219,13 @@ class CalibrationSet:
     def n_cal(self) -> int:
         return self.all_scores().size
 
+    def part_q_hat(self, name: str) -> float:
+        """The q_hat part ``name``'s radii are drawn with."""
+        return self.part(name).q_hat
+
     def part(self, name: str) -> Calibration:
-        """One part's :class:`Calibration`: its sigma with the joint scores and q_hat."""
+        """One part's :class:`Calibration`: its sigma with its q_hat and the scores that q_hat
+        is the quantile of (its own, or with a joint quantile all of them)."""
         if name not in self._parts:
             raise CalibrationError(f"no calibrated part {name!r}; the set has {self.parts}")
         return self._parts[name]
@@ -251,11 +275,12 @@ def calibrate_set(
     *,
     delta: float = DELTA,
     settings: Mapping[str, Any] | None = None,
+    quantile: str = JOINT,
 ) -> CalibrationSet:
     """sigma per part from its training errors
     (:func:`~pss_drake.calibration.conformal.sigma_table`, empty rows filled within their event
-    class), the scores of each part's calibration trajectories on its own index set, and one
-    q_hat of all the scores.
+    class), the scores of each part's calibration trajectories on its own index set, and q_hat
+    as ``quantile`` says (module docstring).
 
     ``train_errors[name]`` (N_train_k, *index_sets[name].shape), ``cal_errors[name]``
     (N_cal_k, …) [m]; a part may have no calibration trajectories (an empty array). The index
@@ -281,6 +306,7 @@ def calibrate_set(
         n_train=n_train,
         settings=dict(settings or {}),
         created=_creation_info(),
+        quantile=quantile,
     )
 
 
@@ -305,10 +331,11 @@ def calibration_to_dict(cal: CalibrationSet) -> dict[str, Any]:
         "settings": dict(cal.settings),
         "delta": cal.delta,
         "n_cal": cal.n_cal,
-        "quantile": JOINT,
+        "quantile": cal.quantile,
         "q_hat": _encode(cal.q_hat),
         "parts": {
             name: {
+                "q_hat": _encode(cal.part_q_hat(name)),
                 "n_train": int(cal.n_train[name]),
                 "index_set": cal.index_sets[name].to_dict(),
                 "sigma": np.asarray(cal.sigma[name]).tolist(),
@@ -376,10 +403,10 @@ def calibration_from_dict(raw: Any, source: str = "calibration") -> CalibrationS
             raise CalibrationError(
                 f"{source}: {name} must be an object, got {type(raw[name]).__name__}; {redo}"
             )
-    if raw["quantile"] != JOINT:
+    if raw["quantile"] not in QUANTILES:
         raise CalibrationError(
-            f"{source}: quantile {raw['quantile']!r}; this code reads joint calibrations"
-            f" only; {redo}"
+            f"{source}: quantile {raw['quantile']!r}; this code reads {' and '.join(QUANTILES)}"
+            f" calibrations; {redo}"
         )
     if not isinstance(raw["parts"], Mapping) or not raw["parts"]:
         raise CalibrationError(f"{source}: parts must be a non-empty object; {redo}")
@@ -392,7 +419,7 @@ def calibration_from_dict(raw: Any, source: str = "calibration") -> CalibrationS
     if raw["n_cal"] != n_cal:
         raise CalibrationError(f"{source}: n_cal is {raw['n_cal']} but {n_cal} scores are stored")
     try:
-        return CalibrationSet(
+        made = CalibrationSet(
             index_sets=index_sets,
             sigma=sigma,
             scores=scores_,
@@ -401,9 +428,19 @@ def calibration_from_dict(raw: Any, source: str = "calibration") -> CalibrationS
             n_train=n_train,
             settings=raw["settings"],
             created=raw["created"],
+            quantile=raw["quantile"],
         )
     except CalibrationError as error:
         raise CalibrationError(f"{source}: {error}; {redo}") from None
+    for name, part in raw["parts"].items():
+        if "q_hat" in part and _decode(part["q_hat"], f"{source}: {name} q_hat") != made.part_q_hat(
+            name
+        ):
+            raise CalibrationError(
+                f"{source}: part {name!r} states q_hat {part['q_hat']}, its scores give"
+                f" {made.part_q_hat(name)}; {redo}"
+            )
+    return made
 
 
 def save_calibration(path: str | Path, cal: CalibrationSet) -> Path:

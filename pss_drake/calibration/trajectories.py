@@ -38,6 +38,7 @@ from pss_drake.calibration.conformal import (
     scores,
 )
 from pss_drake.calibration.files import (
+    PER_SCENARIO,
     CalibrationSet,
     calibrate_set,
     calibration_label,
@@ -302,10 +303,12 @@ def calibration_from_runs(
     seed0: int = CALIBRATION_SEED,
     delta: float = DELTA,
     predictor: str = "world_model",
+    quantile: str = PER_SCENARIO,
 ) -> CalibrationSet:
     """The calibration set of trajectories ``0 … n_train - 1`` (sigma) and ``n_train …
     n_train + n_cal - 1`` (scores, q_hat) saved in ``directory``: sigma per object and event
-    class, each row's largest training error over all its times, one joint q_hat, the entries
+    class, each row's largest training error over all its times, q_hat as ``quantile`` says
+    (:mod:`~pss_drake.calibration.files`), the entries
     after the robot's first hazard contact left out of both; ``predictor``: the backend the
     trajectories asked, as its settings record it. Raises ``ValueError`` for a trajectory run
     with another closed loop than the data policy's."""
@@ -324,10 +327,12 @@ def calibration_from_runs(
         "after_contact": "censored",
         "split": "by whole trajectory: the first n_train of the stream train sigma, the next "
         "n_cal give the scores",
-        "command": f"pss-drake calibrate --n-train {n_train} --n-cal {n_cal} --seed {seed0}",
+        "quantile": quantile,
+        "command": f"pss-drake calibrate --n-train {n_train} --n-cal {n_cal} --seed {seed0}"
+        f" --quantile {quantile}",
     }
     index_sets = {s: scenario_index_set(s) for s in SCENARIOS}
-    return calibrate_set(train, cal, index_sets, delta=delta, settings=settings)
+    return calibrate_set(train, cal, index_sets, delta=delta, settings=settings, quantile=quantile)
 
 
 @dataclass(frozen=True)
@@ -365,7 +370,9 @@ def coverage_by_seed(
     out = {}
     for seed, members in sorted(by_seed.items()):
         held = held_out_scores(directory, calibration, members)
-        covered = sum(int(np.count_nonzero(r <= calibration.q_hat)) for r in held.values())
+        covered = sum(
+            int(np.count_nonzero(r <= calibration.part_q_hat(name))) for name, r in held.items()
+        )
         out[seed] = (covered, sum(int(r.size) for r in held.values()))
     return out
 
@@ -375,7 +382,7 @@ def coverage_of_held_out(
 ) -> CoverageReport:
     """Empirical joint coverage of held-out scores (:func:`held_out_scores`): a score within
     the calibration's q_hat, per scenario and over all."""
-    per = {s: coverage_of_scores(r, calibration.q_hat) for s, r in held_out.items()}
+    per = {s: coverage_of_scores(r, calibration.part_q_hat(s)) for s, r in held_out.items()}
     overall = coverage_of_counts(
         sum(c.covered for c in per.values()), sum(c.n for c in per.values())
     )
