@@ -52,7 +52,7 @@ bench: $(VENV)/.installed assets
 clean:
 	rm -rf $(VENV) out build *.egg-info .pytest_cache .ruff_cache
 
-# The full benchmark (every method x 150 configurations, ~9 min on 2 cores) and its summary.
+# The full benchmark (every method x 150 configurations, ~20 min on 2 cores) and its summary.
 benchmark: $(VENV)/.installed assets
 	MUJOCO_GL=egl $(VENV)/bin/pss-drake benchmark --methods plain_cbf backup_cbf pss pss_no_conformal pss_oracle omnivla --workers 2 --out out/benchmark
 	$(VENV)/bin/pss-drake summarize out/benchmark
