@@ -12,7 +12,9 @@ A trajectory is one closed-loop episode run by a *policy*, the method whose loop
 data policy (:data:`DATA_POLICY`, the PSS chain without a conformal margin) for the
 calibration, or ``pss`` with a calibration in the loop for held-out coverage where that
 calibration is used. Each is saved as ``DIR/trajectories/NNNNN.npz`` (errors, the event class
-of each answer, a JSON metadata string, and the answers with the tracks they were made from);
+of each answer, a JSON metadata string, the answers with the tracks they were made from, and
+the true object states they were scored against, so that :func:`rescore_trajectory` can score
+it again without running it);
 a folder is never mixed across closed loops (:func:`check_closed_loop`). A trajectory whose
 episode raised is saved with its traceback and scores +inf (it is never silently dropped).
 Running the episodes is :mod:`pss_drake.diagrams.calibration`'s.
