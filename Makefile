@@ -69,5 +69,6 @@ calibrate: $(VENV)/.installed assets
 # chromium (apt-get install chromium) headless with software WebGL.
 CHROMIUM ?= chromium
 pictures: $(VENV)/.installed assets
+	mkdir -p out/pictures
 	MUJOCO_GL=egl $(VENV)/bin/pss-drake episode ceiling_00 --method pss --full --meshcat-html out/pictures/ceiling_00_pss.html
 	$(CHROMIUM) --headless --no-sandbox --no-first-run --disable-background-networking --disable-component-update --disable-sync --user-data-dir=out/pictures/chromium --enable-unsafe-swiftshader --use-angle=swiftshader --window-size=1280,800 --virtual-time-budget=9000 --screenshot=docs/meshcat_ceiling_00.png file://$(CURDIR)/out/pictures/ceiling_00_pss.html
