@@ -15,7 +15,6 @@ p75, p90). Not a library command: the residual is scored by wrapping the library
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from pathlib import Path
 
@@ -26,7 +25,12 @@ from pss_drake.calibration.classes import split_by_class
 from pss_drake.calibration.conformal import coverage_of_scores, scores
 from pss_drake.calibration.files import calibrate_set
 from pss_drake.calibration.index_set import EVENT_CLASSES, object_index_set, scenario_index_set
-from pss_drake.calibration.trajectories import censor_after_contact, trajectory_path
+from pss_drake.calibration.trajectories import (
+    censor_after_contact,
+    load_recorded_run,
+    load_trajectory,
+    trajectory_path,
+)
 from pss_drake.motion import ForecastError, MotionConfig, forecast
 from pss_drake.scenarios.registry import SCENARIOS
 
@@ -55,18 +59,12 @@ def _residual_errors(answers, truth, inventory, index_set, region):
 
 
 def _load(path: Path):
-    with np.load(path) as f:
-        meta = json.loads(str(f["meta"]))
-        if meta.get("error"):
-            return meta, None
-        truth = records.ObjectTruth(
-            tuple(meta["truth_ids"]),
-            np.asarray(f["truth_times"], float),
-            np.asarray(f["truth_xy"], float),
-            np.asarray(f["truth_lowest"], float),
-        )
-        answers, inventory, region = records.answers_from_json(str(f["answers"]))
-        saved = np.asarray(f["errors"], float), np.asarray(f["classes"])
+    errors, classes, meta = load_trajectory(path)
+    if errors is None:
+        return meta, None
+    run = load_recorded_run(path)
+    answers, inventory, region, truth = run.records, run.inventory, run.region, run.truth
+    saved = errors, classes
     layout = object_index_set(meta["scenario"])
     residual = _residual_errors(answers, truth, inventory, layout, region)
     base = np.zeros(layout.shape[:2])  # r_j + d_j at the first future time, per answer

@@ -165,22 +165,33 @@ def save_trajectory(
     return path
 
 
-def rescore_trajectory(path: Path) -> bool:
-    """Score a saved trajectory again with this code's scoring and class rules from the
-    answers and truth it recorded (:func:`save_trajectory`), and save it in this code's
-    format; False (and nothing written) for a failed trajectory. Raises ``ValueError`` for a
-    file that recorded no truth (made before truth was kept: run it again)."""
-    from pss_drake.calibration.records import (  # records needs MuJoCo; only rescoring does
+@dataclass(frozen=True, eq=False)
+class RecordedRun:
+    """What a saved trajectory recorded of its run (:func:`load_recorded_run`): ``meta``,
+    the answers (``records``, with the tracks each was made from), the ``inventory`` and
+    ``region`` they were scored with, the ``truth``, and the JSON the answers were saved as."""
+
+    meta: dict
+    records: tuple
+    inventory: tuple
+    region: tuple | None
+    truth: ObjectTruth
+    answers_json: str
+
+
+def load_recorded_run(path: Path) -> RecordedRun | None:
+    """The answers and truth a saved trajectory recorded (:func:`save_trajectory`); None for a
+    failed trajectory. Raises ``ValueError`` for a file that recorded no truth (made before
+    truth was kept: run it again)."""
+    from pss_drake.calibration.records import (  # records needs MuJoCo; only this does
         ObjectTruth,
         answers_from_json,
-        trajectory_classes,
-        trajectory_errors,
     )
 
     with np.load(path) as f:
         meta = json.loads(str(f["meta"]))
         if meta.get("error"):
-            return False
+            return None
         if "truth_xy" not in f.files or not str(f["answers"]):
             raise ValueError(
                 f"{path} did not record its answers and truth, so it cannot be scored again;"
@@ -194,10 +205,23 @@ def rescore_trajectory(path: Path) -> bool:
         )
         answers = str(f["answers"])
     records, inventory, region = answers_from_json(answers)
-    index_set = object_index_set(meta["scenario"])
-    errors = trajectory_errors(records, truth, inventory, index_set, region=region)
-    classes = trajectory_classes(records, inventory, index_set, region=region)
-    save_trajectory(path.parent.parent, errors, meta, classes, answers, truth)
+    return RecordedRun(meta, records, inventory, region, truth, answers)
+
+
+def rescore_trajectory(path: Path) -> bool:
+    """Score a saved trajectory again with this code's scoring and class rules from the
+    answers and truth it recorded (:func:`load_recorded_run`), and save it in this code's
+    format; False (and nothing written) for a failed trajectory. Raises ``ValueError`` for a
+    file that recorded no truth."""
+    from pss_drake.calibration.records import trajectory_classes, trajectory_errors
+
+    run = load_recorded_run(path)
+    if run is None:
+        return False
+    index_set = object_index_set(run.meta["scenario"])
+    errors = trajectory_errors(run.records, run.truth, run.inventory, index_set, region=run.region)
+    classes = trajectory_classes(run.records, run.inventory, index_set, region=run.region)
+    save_trajectory(path.parent.parent, errors, run.meta, classes, run.answers_json, run.truth)
     return True
 
 
