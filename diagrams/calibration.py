@@ -420,7 +420,8 @@ def calibrate(
     if policy == DATA_POLICY:
         # The calibration scores and the held-out ones, per case seed (in-sample for the
         # former: q_hat was chosen from them).
-        by_seed = coverage_by_seed(directory, made, range(n_train, n_fit + n_test), seed0)
+        pooled = {k: np.concatenate([made.scores[k], held_out.get(k, [])]) for k in made.parts}
+        by_seed = coverage_by_seed(made, pooled, range(n_train, n_fit + n_test), seed0)
         figures["coverage_by_seed"] = {
             str(seed): {"covered": c, "n": n} for seed, (c, n) in by_seed.items()
         }

@@ -379,7 +379,7 @@ def test_held_out_coverage_counts_the_scores_within_the_joint_q_hat(tmp_path):
     # Only the scenarios held out are reported.
     assert set(held_out_scores(tmp_path, cal, [90, 91])) == {"ceiling", "stack"}
     # Per case seed: trajectories 90-119 share the fourth seed, 120-149 the fifth.
-    by_seed = coverage_by_seed(tmp_path, cal, range(90, 150), CALIBRATION_SEED)
+    by_seed = coverage_by_seed(cal, held_out, range(90, 150), CALIBRATION_SEED)
     assert list(by_seed) == [CALIBRATION_SEED + 3, CALIBRATION_SEED + 4]
     assert sum(c for c, _ in by_seed.values()) == report.overall.covered
     assert all(n == BLOCK for _, n in by_seed.values())

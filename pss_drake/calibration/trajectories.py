@@ -384,23 +384,26 @@ def held_out_scores(
 
 
 def coverage_by_seed(
-    directory: Path, calibration: CalibrationSet, indices: Iterable[int], seed0: int
+    calibration: CalibrationSet,
+    by_part: Mapping[str, np.ndarray],
+    indices: Iterable[int],
+    seed0: int,
 ) -> dict[int, tuple[int, int]]:
     """Per case seed, ``(covered, n)`` of the trajectories ``indices`` under the
-    calibration's q_hat (each scored on its part's sigma, as :func:`held_out_scores`).
-    Trajectories of one seed share its cases' draw; coverage that drifts across seeds says
-    the seeds' trajectories are not alike, which split-level re-splits cannot show."""
-    by_seed: dict[int, list[int]] = {}
+    calibration's q_hat of their part; ``by_part[scenario]`` are the scores of the
+    trajectories of ``indices`` of that scenario, in index order (as :func:`gather` and
+    :func:`held_out_scores` give them). Trajectories of one seed share its cases' draw;
+    coverage that drifts across seeds says the seeds' trajectories are not alike, which
+    split-level re-splits cannot show."""
+    taken = dict.fromkeys(by_part, 0)
+    out: dict[int, tuple[int, int]] = {}
     for i in indices:
-        by_seed.setdefault(TrajectorySpec(i, seed0).seed, []).append(i)
-    out = {}
-    for seed, members in sorted(by_seed.items()):
-        held = held_out_scores(directory, calibration, members)
-        covered = sum(
-            int(np.count_nonzero(r <= calibration.part_q_hat(name))) for name, r in held.items()
-        )
-        out[seed] = (covered, sum(int(r.size) for r in held.values()))
-    return out
+        spec = TrajectorySpec(i, seed0)
+        r = float(np.asarray(by_part[spec.scenario])[taken[spec.scenario]])
+        taken[spec.scenario] += 1
+        covered, n = out.get(spec.seed, (0, 0))
+        out[spec.seed] = (covered + int(r <= calibration.part_q_hat(spec.scenario)), n + 1)
+    return dict(sorted(out.items()))
 
 
 def coverage_of_held_out(
