@@ -74,6 +74,16 @@ def _creation_info() -> dict[str, str]:
     }
 
 
+def _check_q_hat(value: float, r: np.ndarray, delta: float) -> None:
+    """Raise :class:`CalibrationError` unless ``value`` is the conformal quantile of ``r``."""
+    expected = q_hat(r, delta)
+    if float(value) != expected:
+        raise CalibrationError(
+            f"q_hat {value} does not match the scores and delta={delta} "
+            f"(the order statistic is {expected})"
+        )
+
+
 @dataclass(frozen=True, eq=False)
 class Calibration:
     """One scenario's conformal calibration: sigma per index, the scores and q_hat.
@@ -110,12 +120,7 @@ class Calibration:
             raise CalibrationError("scores must be a 1-D list of non-negative numbers or +inf")
         if self.n_train < 1:
             raise CalibrationError(f"n_train must be >= 1, got {self.n_train}")
-        expected = q_hat(r, self.delta)
-        if float(self.q_hat) != expected:
-            raise CalibrationError(
-                f"q_hat {self.q_hat} does not match the scores and delta={self.delta} "
-                f"(the order statistic is {expected})"
-            )
+        _check_q_hat(self.q_hat, r, self.delta)
         for a in (sigma, r):
             a.setflags(write=False)
         object.__setattr__(self, "sigma", sigma)
@@ -183,12 +188,7 @@ class CalibrationSet:
         if set(self.n_train) != set(names):
             raise CalibrationError(f"n_train has parts {tuple(self.n_train)}, expected {names}")
         everything = self.all_scores()
-        expected = q_hat(everything, self.delta)
-        if float(self.q_hat) != expected:
-            raise CalibrationError(
-                f"q_hat {self.q_hat} does not match the scores and delta={self.delta} "
-                f"(the order statistic is {expected})"
-            )
+        _check_q_hat(self.q_hat, everything, self.delta)
         joint = self.quantile == JOINT
         parts = {
             # Validates each part's sigma, and its q_hat against the scores it is of.
