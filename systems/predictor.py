@@ -194,9 +194,10 @@ class EventPredictor(LeafSystem):
                 recoverable=self._recoverable(context, made_from),
                 **review,
             )
-        if self._is_request_time(t) and memory.pending is not None:
+        asking = self._is_request_time(t)
+        if asking and memory.pending is not None:
             memory = replace(memory, busy=memory.busy + 1)  # still working on the last one
-        elif self._is_request_time(t):
+        elif asking:
             request = PredictionRequest.of(t, self._knowledge, frames, tracks)
             started = time.perf_counter()
             answer = self._predictor.predict(request)
