@@ -239,39 +239,18 @@ def resplit_coverage(
     coverage of the others. ``per_part``: each part is re-split on its own, with its own
     q_hat, as a per-scenario calibration does (the rates are then over all parts' held-out
     scores together)."""
-    if per_part:
-        return _resplit_per_part(calibration_scores, held_out, delta, n_resplits, seed)
     names = sorted(set(calibration_scores) | set(held_out))
-    own = np.concatenate([np.asarray(calibration_scores.get(n, ()), float) for n in names])
-    test = np.concatenate([np.asarray(held_out.get(n, ()), float) for n in names])
-    score = np.concatenate([own, test])
-    n_cal = own.size
-    if not 0 < n_cal < score.size:
-        raise CalibrationError(f"{score.size} scores cannot be re-split into {n_cal} + rest")
-    rng = np.random.default_rng(seed)
-    rates = np.empty(n_resplits)
-    for k in range(n_resplits):
-        order = rng.permutation(score.size)
-        limit = q_hat(score[order[:n_cal]], delta)
-        rates[k] = float(np.mean(score[order[n_cal:]] <= limit))
-    return ResplitReport(rates, n_cal, score.size - n_cal, 1.0 - delta)
-
-
-def _resplit_per_part(
-    calibration_scores: Mapping[str, np.ndarray],
-    held_out: Mapping[str, np.ndarray],
-    delta: float,
-    n_resplits: int,
-    seed: int,
-) -> ResplitReport:
-    names = sorted(set(calibration_scores) | set(held_out))
-    pools = []
-    for n in names:
-        own = np.asarray(calibration_scores.get(n, ()), float)
-        test = np.asarray(held_out.get(n, ()), float)
-        if not 0 < own.size < own.size + test.size:
-            raise CalibrationError(f"part {n!r}: its scores cannot be re-split")
-        pools.append((np.concatenate([own, test]), own.size))
+    own = {n: np.asarray(calibration_scores.get(n, ()), float) for n in names}
+    test = {n: np.asarray(held_out.get(n, ()), float) for n in names}
+    groups = [[n] for n in names] if per_part else [names]
+    pools = []  # (the pooled scores of a group, how many of them calibrate)
+    for group in groups:
+        n_cal = sum(own[n].size for n in group)
+        score = np.concatenate([own[n] for n in group] + [test[n] for n in group])
+        if not 0 < n_cal < score.size:
+            what = f"part {group[0]!r}: its" if per_part else f"{score.size}"
+            raise CalibrationError(f"{what} scores cannot be re-split into {n_cal} + rest")
+        pools.append((score, n_cal))
     rng = np.random.default_rng(seed)
     rates = np.empty(n_resplits)
     for k in range(n_resplits):
