@@ -26,10 +26,15 @@ def load() -> ModuleType:
 
 
 class _OpenCv:
-    """Reads attributes of ``cv2``, imported by :func:`load` on first use."""
+    """Reads attributes of ``cv2``, imported by :func:`load` on first use and kept (copying
+    and comparing the environment on every read cost 15 % of an episode's time)."""
+
+    _module: ModuleType | None = None
 
     def __getattr__(self, name: str) -> Any:
-        return getattr(load(), name)
+        if _OpenCv._module is None:
+            _OpenCv._module = load()
+        return getattr(_OpenCv._module, name)
 
 
 cv2 = _OpenCv()
