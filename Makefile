@@ -61,7 +61,10 @@ benchmark: $(VENV)/.installed assets
 	cp out/benchmark/headline.md docs/benchmark_headline.md
 	cp out/benchmark/safe_rate.png docs/benchmark_safe_rate.png
 
-# The shipped conformal calibration (1480 trajectories, ~50 min on 2 cores) and its coverage.
+# The shipped conformal calibration, made in pss's own closed loop to a fixed point (a round of
+# the data policy, then up to 2 rounds of pss with the previous file in the loop, 600
+# trajectories each, and 600 held out in the shipped file's loop; resumable: run it again after
+# an interruption), and its coverage. Delete out/calibration to remake it from scratch.
 calibrate: $(VENV)/.installed assets
 	MUJOCO_GL=egl $(VENV)/bin/pss-drake calibrate --workers 2 --coverage --resplits 1000 --out models/calibration.json
 

@@ -16,6 +16,8 @@ with another one is refused.
 
 from __future__ import annotations
 
+import math
+import shutil
 import traceback
 from collections.abc import Iterable
 from concurrent.futures import as_completed
@@ -28,7 +30,7 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import LogVectorOutput
 
 from pss_drake.calibration import workspace
-from pss_drake.calibration.conformal import DELTA, N_CAL
+from pss_drake.calibration.conformal import DELTA, N_CAL, q_hat
 from pss_drake.calibration.files import PER_SCENARIO
 from pss_drake.calibration.index_set import object_index_set
 from pss_drake.calibration.records import (
@@ -44,8 +46,13 @@ from pss_drake.calibration.trajectories import (
     BLOCK,
     CALIBRATION_SEED,
     DATA_POLICY,
+    FIXED_POINT_ROUNDS,
+    FIXED_POINT_TOLERANCE,
+    N_CAL_IN_LOOP,
     N_TEST,
+    N_TEST_IN_LOOP,
     N_TRAIN,
+    N_TRAIN_IN_LOOP,
     TrajectorySpec,
     calibration_from_runs,
     check_closed_loop,
@@ -303,6 +310,117 @@ def _coverage_dict(c) -> dict:
     }
 
 
+def _file_figures(made, path: Path, latencies: dict) -> dict:
+    """What ``calibrate`` reports of a calibration file ``made`` saved at ``path``."""
+    figures = {
+        "calibration": str(path),
+        "predictor": made.settings.get("predictor", "unknown"),
+        "data_policy": made.settings.get("data_policy", DATA_POLICY),
+        "q_hat": made.q_hat,
+        "quantile": made.quantile,
+        "q_hat_per_scenario": {k: made.part_q_hat(k) for k in made.parts},
+        "n_cal": made.n_cal,
+        "n_train": dict(made.n_train),
+        "delta": made.delta,
+        "scores_per_part": {
+            k: {
+                "n": int(np.size(v)),
+                "median": float(np.median(v)) if np.size(v) else None,
+                "infinite": int(np.count_nonzero(np.isinf(v))),
+            }
+            for k, v in made.scores.items()
+        },
+        **latencies,
+    }
+    if "fixed_point" in made.settings:
+        figures["fixed_point"] = made.settings["fixed_point"]
+    if latencies.get("latency"):
+        # The declared latency must cover the compute time measured here (its p99).
+        slowest = max(v["p99_ms"] for v in latencies["latency"].values())
+        figures["declared_latency_s"] = DECLARED_LATENCY
+        figures["p99_within_declared_latency"] = slowest <= 1e3 * DECLARED_LATENCY
+    return figures
+
+
+def _coverage_figures(
+    made,
+    folder: Path,
+    test: range,
+    policy: str,
+    predictor: Any,
+    resplits: int,
+    by_seed: tuple[Path, range, int] | None,
+) -> dict:
+    """Held-out coverage of ``made`` over trajectories ``test`` saved in ``folder`` (run by
+    ``policy``), its re-splits with the calibration's own scores (``resplits`` K > 0), and,
+    with ``by_seed`` ``(scores folder, score indices, seed0)``, coverage per case seed of the
+    calibration's scores and the held-out ones."""
+    from pss_drake.calibration.conformal import resplit_coverage
+
+    held_out = held_out_scores(folder, made, test)
+    report = coverage_of_held_out(made, held_out)
+    figures = {
+        "coverage_policy": policy,
+        "coverage_predictor": trajectory_predictor(predictor),
+        "held_out": latency_figures(folder, test),
+        "coverage": {
+            "overall": _coverage_dict(report.overall),
+            **{k: _coverage_dict(v) for k, v in report.per_scenario.items()},
+        },
+        # The q_hat the held-out scores would give on the calibration's sigma: at a fixed
+        # point of the in-loop calibration, close to the calibration's own.
+        "held_out_q_hat": {
+            k: float(q_hat(v, made.delta)) for k, v in held_out.items() if np.size(v)
+        },
+    }
+    if by_seed is not None:
+        # The calibration scores and the held-out ones, per case seed (in-sample for the
+        # former: q_hat was chosen from them); the score folder's indices precede the test's.
+        score_folder, score_indices, seed0 = by_seed
+        own = held_out_scores(score_folder, made, score_indices) if score_folder != folder else {}
+        pooled = {
+            k: np.concatenate([own.get(k, made.scores[k]), held_out.get(k, [])]) for k in made.parts
+        }
+        seeds = coverage_by_seed(made, pooled, [*score_indices, *test], seed0)
+        figures["coverage_by_seed"] = {
+            str(seed): {"covered": c, "n": n} for seed, (c, n) in seeds.items()
+        }
+    if resplits:
+        resplit = resplit_coverage(
+            made.scores,
+            held_out,
+            delta=made.delta,
+            n_resplits=resplits,
+            per_part=made.quantile == PER_SCENARIO,
+        )
+        lo, hi = resplit.quantiles()
+        figures["resplit_coverage"] = {
+            "resplits": resplits,
+            "n_cal": resplit.n_cal,
+            "n_test": resplit.n_test,
+            "mean": resplit.mean,
+            "p05": lo,
+            "p95": hi,
+            "below_target": resplit.below_target,
+            # Split conformal's mean coverage lies in [1 - delta, 1 - delta + 1/(n + 1)],
+            # n the scores each q_hat is ranked among (per scenario: the smallest part's).
+            "theory": theory_band(made),
+        }
+    return figures
+
+
+def theory_band(made) -> list[float]:
+    """The mean coverage split conformal gives exchangeable scores: at least ``1 - delta``,
+    at most ``1 - delta + 1 / (n + 1)``, n the calibration scores each q_hat is ranked among
+    (per scenario: the smallest part's count, the widest band)."""
+    n = (
+        min(int(np.size(v)) for v in made.scores.values())
+        if made.quantile == PER_SCENARIO
+        else sum(int(np.size(v)) for v in made.scores.values())
+    )
+    return [1.0 - made.delta, min(1.0, 1.0 - made.delta + 1.0 / (n + 1))]
+
+
 def calibrate(
     directory: Path,
     *,
@@ -321,7 +439,9 @@ def calibrate(
     predictor: Any = None,
     quantile: str = PER_SCENARIO,
 ) -> dict:
-    """Make a calibration, or check one, and return its figures (``pss-drake calibrate``).
+    """Make a calibration in the data policy's loop, or check one, and return its figures
+    (``pss-drake calibrate --loop data_policy``; the deployed loop is
+    :func:`calibrate_in_loop`).
 
     Without ``calibration``: run (or reuse) trajectories ``0 … n_train + n_cal - 1`` of the
     data policy in ``directory`` and save the calibration they make to ``out`` (default
@@ -336,7 +456,6 @@ def calibrate(
     (:mod:`~pss_drake.calibration.files`). Raises ``ValueError`` for settings that do not fit
     together."""
     from pss_drake.calibration import load_calibration, save_calibration
-    from pss_drake.calibration.conformal import resplit_coverage
 
     if resplits and not coverage:
         raise ValueError("re-splits need the held-out coverage")
@@ -371,30 +490,7 @@ def calibrate(
     else:
         made, path = load_calibration(calibration), Path(calibration)
         latencies = {}
-    figures = {
-        "calibration": str(path),
-        "predictor": made.settings.get("predictor", "unknown"),
-        "q_hat": made.q_hat,
-        "quantile": made.quantile,
-        "q_hat_per_scenario": {k: made.part_q_hat(k) for k in made.parts},
-        "n_cal": made.n_cal,
-        "n_train": dict(made.n_train),
-        "delta": made.delta,
-        "scores_per_part": {
-            k: {
-                "n": int(np.size(v)),
-                "median": float(np.median(v)) if np.size(v) else None,
-                "infinite": int(np.count_nonzero(np.isinf(v))),
-            }
-            for k, v in made.scores.items()
-        },
-        **latencies,
-    }
-    if latencies.get("latency"):
-        # The declared latency must cover the compute time measured here (its p99).
-        slowest = max(v["p99_ms"] for v in latencies["latency"].values())
-        figures["declared_latency_s"] = DECLARED_LATENCY
-        figures["p99_within_declared_latency"] = slowest <= 1e3 * DECLARED_LATENCY
+    figures = _file_figures(made, path, latencies)
     if not coverage:
         return figures
     in_loop = None if policy == DATA_POLICY else calibration
@@ -408,39 +504,181 @@ def calibrate(
         progress=progress,
         predictor=predictor,
     )
-    held_out = held_out_scores(directory, made, test)
-    report = coverage_of_held_out(made, held_out)
-    figures["coverage_policy"] = policy
-    figures["coverage_predictor"] = trajectory_predictor(predictor)
-    figures["held_out"] = latency_figures(directory, test)
-    figures["coverage"] = {
-        "overall": _coverage_dict(report.overall),
-        **{k: _coverage_dict(v) for k, v in report.per_scenario.items()},
+    by_seed = (directory, range(n_train, n_fit), seed0) if policy == DATA_POLICY else None
+    figures.update(_coverage_figures(made, directory, test, policy, predictor, resplits, by_seed))
+    return figures
+
+
+def _json_number(x: float) -> float | str:
+    """``x`` as a calibration file's settings hold it (+inf as ``"inf"``)."""
+    return "inf" if math.isinf(x) else float(x)
+
+
+def margins(made) -> dict[str, float]:
+    """Per scenario, the conformal margin ``ρ = q_hat·sigma`` of its median index-set row [m]
+    (sigma is one value per row): what the disks grow by. A score is an error over sigma, so a
+    loop that errs twice as much everywhere trains twice the sigma and gives the same q_hat;
+    this shows it."""
+    out = {}
+    for k in made.parts:
+        sigma = np.asarray(made.sigma[k], dtype=float)
+        out[k] = made.part_q_hat(k) * float(np.median(sigma.reshape(sigma.shape[0], -1)[:, 0]))
+    return out
+
+
+def q_hat_change(before, after) -> float:
+    """The largest relative change of a scenario's q_hat from calibration ``before`` to
+    ``after`` (0 for two infinite ones, +inf when one of them is)."""
+    changes = []
+    for k in after.parts:
+        a, b = before.part_q_hat(k), after.part_q_hat(k)
+        if math.isinf(a) or math.isinf(b):
+            changes.append(0.0 if a == b else math.inf)
+        else:
+            changes.append(abs(b - a) / a if a > 0 else (0.0 if b == a else math.inf))
+    return max(changes)
+
+
+def calibrate_in_loop(
+    directory: Path,
+    *,
+    n_train: int = N_TRAIN_IN_LOOP,
+    n_cal: int = N_CAL_IN_LOOP,
+    n_test: int = N_TEST_IN_LOOP,
+    seed0: int = CALIBRATION_SEED,
+    delta: float = DELTA,
+    workers: int = 2,
+    out: Path | None = None,
+    rounds: int = FIXED_POINT_ROUNDS,
+    tolerance: float = FIXED_POINT_TOLERANCE,
+    coverage: bool = True,
+    resplits: int = 0,
+    progress: bool = True,
+    predictor: Any = None,
+    quantile: str = PER_SCENARIO,
+) -> dict:
+    """Calibrate ``pss`` in its own closed loop, to a fixed point (``pss-drake calibrate``,
+    the default ``--loop deployed``), and return the figures.
+
+    Round 0 starts it: the data policy's trajectories (no conformal margin in the loop) make
+    file 1. Round r ≥ 1 runs ``pss`` with file r in the loop and makes file r + 1 from those
+    trajectories. The rounds stop, by a rule fixed before any runs, after the first in-loop
+    round whose file changed every scenario's q_hat by less than ``tolerance`` (relative), or
+    after ``rounds`` in-loop rounds (the file then says it did not converge). Each round's
+    file also records its median margin (:func:`margins`), what the disks grow by. Each round
+    runs ``n_train + n_cal`` fresh trajectories of the stream from ``seed0`` (round r:
+    indices ``r (n_train + n_cal)`` on), in ``directory/round<r>``, and saves its file as
+    ``directory/calibration<r + 1>.json``; the last one is copied to ``out`` (default
+    ``directory/calibration.json``) byte for byte. ``coverage``: then ``n_test`` held-out
+    trajectories, the indices after the last round's, run by ``pss`` with that file in the
+    loop (``directory/held_out``), give its coverage, its re-splits with the last round's
+    scores (``resplits`` K > 0; exchangeable with the held-out ones to the extent that the
+    last two files are alike, which the rule bounds) and the q_hat they would give
+    themselves.
+
+    Resumable: a round whose file exists is not made again (its trajectories, and the next
+    round's, were run with that file), and every folder keeps the trajectories it has.
+    Raises ``ValueError`` for settings that do not fit together."""
+    from pss_drake.calibration import load_calibration, save_calibration
+
+    if rounds < 1:
+        raise ValueError("the in-loop calibration needs at least one round in pss's loop")
+    if not 0.0 < tolerance < 1.0:
+        raise ValueError(f"tolerance must lie strictly between 0 and 1, got {tolerance}")
+    if resplits and not coverage:
+        raise ValueError("re-splits need the held-out coverage")
+    directory = Path(directory)
+    n_fit = n_train + n_cal
+    rule = {
+        "start": f"round 0: the data policy {DATA_POLICY} (no conformal margin in the loop)",
+        "rounds_max": rounds,
+        "tolerance": tolerance,
+        "rule": "stop after the first in-loop round whose file changes every scenario's q_hat"
+        " by less than the tolerance (relative), or after rounds_max in-loop rounds",
     }
-    if policy == DATA_POLICY:
-        # The calibration scores and the held-out ones, per case seed (in-sample for the
-        # former: q_hat was chosen from them).
-        pooled = {k: np.concatenate([made.scores[k], held_out.get(k, [])]) for k in made.parts}
-        by_seed = coverage_by_seed(made, pooled, range(n_train, n_fit + n_test), seed0)
-        figures["coverage_by_seed"] = {
-            str(seed): {"covered": c, "n": n} for seed, (c, n) in by_seed.items()
-        }
-    if resplits:
-        resplit = resplit_coverage(
-            made.scores,
-            held_out,
-            delta=made.delta,
-            n_resplits=resplits,
-            per_part=made.quantile == PER_SCENARIO,
-        )
-        lo, hi = resplit.quantiles()
-        figures["resplit_coverage"] = {
-            "resplits": resplits,
-            "n_cal": resplit.n_cal,
-            "n_test": resplit.n_test,
-            "mean": resplit.mean,
-            "p05": lo,
-            "p95": hi,
-            "below_target": resplit.below_target,
-        }
+    history: list[dict] = []
+    previous = in_loop = None
+    latencies: dict = {}
+    for r in range(rounds + 1):
+        folder, made_path = directory / f"round{r}", directory / f"calibration{r + 1}.json"
+        policy = DATA_POLICY if r == 0 else "pss"
+        fit = range(r * n_fit, (r + 1) * n_fit)
+        if made_path.is_file():
+            made = load_calibration(made_path)
+        else:
+            generate(
+                folder,
+                fit,
+                seed0=seed0,
+                workers=workers,
+                policy=policy,
+                calibration=in_loop,
+                progress=progress,
+                predictor=predictor,
+            )
+            made = calibration_from_runs(
+                folder,
+                n_train=n_train,
+                n_cal=n_cal,
+                seed0=seed0,
+                delta=delta,
+                predictor=trajectory_predictor(predictor),
+                quantile=quantile,
+                first=fit.start,
+                policy=policy,
+                calibration=in_loop,
+                more_settings={
+                    "command": f"pss-drake calibrate --loop deployed --n-train {n_train}"
+                    f" --n-cal {n_cal} --seed {seed0} --rounds {rounds} --tolerance"
+                    f" {tolerance} --quantile {quantile}"
+                },
+            )
+            change = None if previous is None else q_hat_change(previous, made)
+            converged = change is not None and change < tolerance
+            entry = {
+                "round": r,
+                "policy": policy,
+                "in_loop_calibration": made.settings["in_loop_calibration"],
+                "q_hat": {k: _json_number(made.part_q_hat(k)) for k in made.parts},
+                "median_margin": {k: _json_number(v) for k, v in margins(made).items()},
+                "change": None if change is None else _json_number(change),
+            }
+            fixed_point = {
+                **rule,
+                "round": r,
+                "history": [*history, entry],
+                "converged": converged,
+                "stopped": r >= 1 and (converged or r == rounds),
+            }
+            made = replace(made, settings={**made.settings, "fixed_point": fixed_point})
+            save_calibration(made_path, made)
+        history = list(made.settings["fixed_point"]["history"])
+        latencies = latency_figures(folder, fit)
+        if made.settings["fixed_point"]["stopped"]:
+            break
+        previous, in_loop = made, made_path
+    final = directory / f"calibration{r + 1}.json"
+    path = Path(out) if out is not None else directory / "calibration.json"
+    if path.resolve() != final.resolve():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        shutil.copyfile(final, tmp)
+        tmp.replace(path)
+    figures = _file_figures(made, path, latencies)
+    if not coverage:
+        return figures
+    test = range((r + 1) * n_fit, (r + 1) * n_fit + n_test)
+    held_out = directory / "held_out"
+    generate(
+        held_out,
+        test,
+        seed0=seed0,
+        workers=workers,
+        policy="pss",
+        calibration=final,
+        progress=progress,
+        predictor=predictor,
+    )
+    by_seed = (directory / f"round{r}", range(r * n_fit + n_train, (r + 1) * n_fit), seed0)
+    figures.update(_coverage_figures(made, held_out, test, "pss", predictor, resplits, by_seed))
     return figures

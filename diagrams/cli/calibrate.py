@@ -33,16 +33,56 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from pss_drake.calibration.trajectories import (
         CALIBRATION_SEED,
         DATA_POLICY,
+        DEPLOYED,
+        FIXED_POINT_ROUNDS,
+        FIXED_POINT_TOLERANCE,
+        LOOPS,
+        N_CAL_IN_LOOP,
         N_TEST,
+        N_TEST_IN_LOOP,
         N_TRAIN,
+        N_TRAIN_IN_LOOP,
         POLICIES,
     )
 
     parser.add_argument(
         "--dir", type=Path, default=Path("out/calibration"), help="trajectory folder (resumable)"
     )
-    parser.add_argument("--n-train", type=positive_int, default=N_TRAIN, help="sigma trajectories")
-    parser.add_argument("--n-cal", type=positive_int, default=N_CAL, help="score trajectories")
+    parser.add_argument(
+        "--loop",
+        choices=LOOPS,
+        default=DEPLOYED,
+        help="the closed loop the calibration's trajectories run in: deployed (default; pss"
+        " with the calibration in the loop, iterated to a fixed point from a round of the data"
+        f" policy) or {DATA_POLICY} (one pass of the data policy)",
+    )
+    parser.add_argument(
+        "--n-train",
+        type=positive_int,
+        default=None,
+        help=f"sigma trajectories (per round; default {N_TRAIN_IN_LOOP} deployed,"
+        f" {N_TRAIN} {DATA_POLICY})",
+    )
+    parser.add_argument(
+        "--n-cal",
+        type=positive_int,
+        default=None,
+        help=f"score trajectories (per round; default {N_CAL_IN_LOOP} deployed,"
+        f" {N_CAL} {DATA_POLICY})",
+    )
+    parser.add_argument(
+        "--rounds",
+        type=positive_int,
+        default=FIXED_POINT_ROUNDS,
+        help="deployed loop: most rounds in pss's loop after the data policy's start",
+    )
+    parser.add_argument(
+        "--tolerance",
+        type=probability,
+        default=FIXED_POINT_TOLERANCE,
+        help="deployed loop: stop once every scenario's q_hat changes by less than this"
+        " fraction from one round to the next",
+    )
     parser.add_argument(
         "--seed", type=non_negative_int, default=CALIBRATION_SEED, help="first case seed"
     )
@@ -56,7 +96,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="also run held-out trajectories and report empirical joint coverage",
     )
-    parser.add_argument("--n-test", type=positive_int, default=N_TEST, help="held-out trajectories")
+    parser.add_argument(
+        "--n-test",
+        type=positive_int,
+        default=None,
+        help=f"held-out trajectories (default {N_TEST_IN_LOOP} deployed, {N_TEST} {DATA_POLICY})",
+    )
     parser.add_argument(
         "--calibration",
         type=Path,
@@ -76,9 +121,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--policy",
         choices=POLICIES,
         default=DATA_POLICY,
-        help=f"the closed loop of the held-out trajectories: {DATA_POLICY} (the data policy,"
-        " default), or pss running with --calibration FILE in the loop, for --coverage of FILE"
-        " where it is used (use a --dir of its own)",
+        help="with --calibration FILE: the closed loop of the held-out trajectories,"
+        f" {DATA_POLICY} (the data policy, default) or pss running with FILE in the loop (use"
+        " a --dir of its own)",
     )
     parser.add_argument(
         "--quantile",
@@ -98,9 +143,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_json(parser)
 
 
+def _number(x) -> str:
+    return x if isinstance(x, str) else f"{x:.3f}"
+
+
 def _text(figures: dict) -> str:
     q = figures["q_hat"]
-    lines = [f"calibration: {figures['calibration']} (predictor {figures['predictor']})"]
+    lines = [
+        f"calibration: {figures['calibration']} (predictor {figures['predictor']},"
+        f" trajectories run by {figures.get('data_policy', 'the data policy')})"
+    ]
+    if "fixed_point" in figures:
+        fp = figures["fixed_point"]
+        for entry in fp["history"]:
+            own = ", ".join(f"{k} {_number(v)}" for k, v in entry["q_hat"].items())
+            margin = ", ".join(f"{k} {_number(v)}" for k, v in entry["median_margin"].items())
+            change = "" if entry["change"] is None else f"; change {_number(entry['change'])}"
+            lines.append(
+                f"  round {entry['round']} ({entry['policy']}): q_hat {own}; median margin"
+                f" {margin} m{change}"
+            )
+        state = "converged" if fp["converged"] else "did not converge"
+        lines.append(
+            f"  fixed point: {state} after round {fp['round']} (tolerance {fp['tolerance']},"
+            f" at most {fp['rounds_max']} rounds in pss's loop)"
+        )
     lines.append(
         f"q_hat = {q:.3f} (joint; delta {figures['delta']}, N_cal {figures['n_cal']}, "
         f"N_train {sum(figures['n_train'].values())})"
@@ -131,6 +198,9 @@ def _text(figures: dict) -> str:
                 f"coverage {k:9s} {c['covered']}/{c['n']} = {c['rate']:.3f} "
                 f"(95 % Clopper-Pearson [{lo:.3f}, {hi:.3f}])"
             )
+    if "held_out_q_hat" in figures:
+        own = ", ".join(f"{k} {_number(v)}" for k, v in figures["held_out_q_hat"].items())
+        lines.append(f"q_hat the held-out scores would give themselves: {own}")
     if "coverage_by_seed" in figures:
         rates = [
             f"{seed} {c['covered']}/{c['n']}" for seed, c in figures["coverage_by_seed"].items()
@@ -143,11 +213,28 @@ def _text(figures: dict) -> str:
             f"{r['n_test']} held out): mean {r['mean']:.3f}, 5-95 % {r['p05']:.3f}-"
             f"{r['p95']:.3f}, below {1 - figures['delta']:.2f} in {100 * r['below_target']:.0f} %"
         )
+        if "theory" in r:
+            lo, hi = r["theory"]
+            at = "within" if lo <= r["mean"] <= hi else ("below" if r["mean"] < lo else "above")
+            lines.append(
+                f"split conformal's mean coverage for exchangeable scores: {lo:.3f}-{hi:.3f};"
+                f" the re-splits' mean is {at} it"
+            )
     return "\n".join(lines)
 
 
 def main(args: argparse.Namespace) -> int:
-    from pss_drake.diagrams.calibration import calibrate, rescore
+    from pss_drake.calibration.conformal import N_CAL
+    from pss_drake.calibration.trajectories import (
+        DATA_POLICY,
+        DEPLOYED,
+        N_CAL_IN_LOOP,
+        N_TEST,
+        N_TEST_IN_LOOP,
+        N_TRAIN,
+        N_TRAIN_IN_LOOP,
+    )
+    from pss_drake.diagrams.calibration import calibrate, calibrate_in_loop, rescore
 
     from . import writable_folder
 
@@ -162,22 +249,45 @@ def main(args: argparse.Namespace) -> int:
             counts = rescore(args.dir, progress=not args.json)
             done, failed = counts["rescored"], counts["failed"]
             say(args, f"rescored {done} trajectories ({failed} failed runs left as they are)")
-        figures = calibrate(
-            args.dir,
-            n_train=args.n_train,
-            n_cal=args.n_cal,
-            n_test=args.n_test,
-            seed0=args.seed,
-            delta=args.delta,
-            workers=args.workers,
-            out=args.out,
-            calibration=args.calibration,
-            coverage=args.coverage,
-            resplits=args.resplits,
-            policy=args.policy,
-            predictor=predictor,
-            quantile=args.quantile,
-        )
+        if args.calibration is None and args.loop == DEPLOYED:
+            if args.policy != DATA_POLICY:
+                raise ValueError(
+                    "--policy is for checking a --calibration FILE; the deployed"
+                    " loop runs pss itself"
+                )
+            figures = calibrate_in_loop(
+                args.dir,
+                n_train=args.n_train or N_TRAIN_IN_LOOP,
+                n_cal=args.n_cal or N_CAL_IN_LOOP,
+                n_test=args.n_test or N_TEST_IN_LOOP,
+                seed0=args.seed,
+                delta=args.delta,
+                workers=args.workers,
+                out=args.out,
+                rounds=args.rounds,
+                tolerance=args.tolerance,
+                coverage=args.coverage,
+                resplits=args.resplits,
+                predictor=predictor,
+                quantile=args.quantile,
+            )
+        else:
+            figures = calibrate(
+                args.dir,
+                n_train=args.n_train or N_TRAIN,
+                n_cal=args.n_cal or N_CAL,
+                n_test=args.n_test or N_TEST,
+                seed0=args.seed,
+                delta=args.delta,
+                workers=args.workers,
+                out=args.out,
+                calibration=args.calibration,
+                coverage=args.coverage,
+                resplits=args.resplits,
+                policy=args.policy,
+                predictor=predictor,
+                quantile=args.quantile,
+            )
     except ValueError as error:
         raise CliError(str(error)) from None
     if args.json:

@@ -28,8 +28,12 @@ CLASS_SEPARATOR = "@"
 """Joins an object id and an event class into an index-set row key (``ball@moving``)."""
 WORKSPACE_MARGIN = 1.0
 """The workspace reaches this far behind the start and past the goal, m."""
-WORKSPACE_HALF_WIDTH = 1.0
-"""... and this far either side of the route line, m (see :func:`workspace`)."""
+WORKSPACE_HALF_WIDTH = 3.0
+"""... and this far either side of the route line, m (see :func:`workspace`): as wide as the
+detours ``pss`` measurably makes. Fixed before the calibration from ``make benchmark`` at
+``63dd813``: ``pss``'s base strayed up to 3.0 m from the line (dominoes; p95 2.26 m over
+150 episodes), so a 3.0 m band leaves its body (radius 0.403 m) outside in 2 % of them,
+where the 1.0 m band of before left it outside in 89 % (docs/experiments.md)."""
 CALIBRATED_OBJECTS = {
     "ceiling": ("panel",),
     "stack": ("block0", "block1", "block2", "block3", "target", "ball"),

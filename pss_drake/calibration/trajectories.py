@@ -46,7 +46,12 @@ from pss_drake.calibration.files import (
     calibration_label,
     same_calibration,
 )
-from pss_drake.calibration.index_set import IndexSet, object_index_set, scenario_index_set
+from pss_drake.calibration.index_set import (
+    WORKSPACE_HALF_WIDTH,
+    IndexSet,
+    object_index_set,
+    scenario_index_set,
+)
 from pss_drake.scenarios import registry
 from pss_drake.scenarios.base import N_POSES, CaseSpec
 from pss_drake.scenarios.registry import SCENARIOS
@@ -74,6 +79,29 @@ N_TRAIN = 180
 """Training trajectories (sigma) by default: 60 per scenario (how many: docs/experiments.md)."""
 N_TEST = 300
 """Held-out trajectories for coverage by default."""
+DEPLOYED = "deployed"
+LOOPS = (DEPLOYED, DATA_POLICY)
+"""The closed loops ``pss-drake calibrate`` calibrates in: the deployed method's own
+(:func:`~pss_drake.diagrams.calibration.calibrate_in_loop`), or one pass of the data policy's
+(:func:`~pss_drake.diagrams.calibration.calibrate`)."""
+N_TRAIN_IN_LOOP = 180
+"""Sigma trajectories of each round of the in-loop calibration: 60 per scenario (sigma is a
+largest training error, so fewer make it much smaller and the scores heavy-tailed: with 30
+per scenario the data policy's dominoes q_hat was 11.5, with 60 1.3-4.0)."""
+N_CAL_IN_LOOP = 420
+"""Score trajectories of each round: 140 per scenario (q_hat is the 134th of 140 at
+delta 0.05)."""
+N_TEST_IN_LOOP = 600
+"""Held-out trajectories of the in-loop calibration, run with the shipped file in the loop."""
+FIXED_POINT_ROUNDS = 2
+"""Most in-loop rounds after the start (round 0, the data policy's loop)."""
+FIXED_POINT_TOLERANCE = 0.25
+"""The rounds stop when every scenario's q_hat changed by less than this fraction of the
+previous round's. Two independent draws of one loop (the data policy's, 180 + 560
+trajectories each, docs/experiments.md) gave q_hat 7 % (ceiling) and 5 % (stack) apart, the
+dominoes' 3x: the sampling noise of a round bounds how still a fixed point can look."""
+
+
 TRAJECTORY_FORMAT = 14
 """Layout of a saved trajectory; files of other formats are refused with a message."""
 
@@ -213,15 +241,24 @@ def rescore_trajectory(path: Path) -> bool:
     answers and truth it recorded (:func:`load_recorded_run`), and save it in this code's
     format; False (and nothing written) for a failed trajectory. Raises ``ValueError`` for a
     file that recorded no truth."""
-    from pss_drake.calibration.records import trajectory_classes, trajectory_errors
+    from pss_drake.calibration.records import (
+        answers_to_json,
+        trajectory_classes,
+        trajectory_errors,
+    )
 
     run = load_recorded_run(path)
     if run is None:
         return False
     index_set = object_index_set(run.meta["scenario"])
-    errors = trajectory_errors(run.records, run.truth, run.inventory, index_set, region=run.region)
-    classes = trajectory_classes(run.records, run.inventory, index_set, region=run.region)
-    save_trajectory(path.parent.parent, errors, run.meta, classes, run.answers_json, run.truth)
+    # The workspace's width is this code's index set (its length is the case's route).
+    region = run.region
+    if region is not None:
+        region = (region[0], region[1], WORKSPACE_HALF_WIDTH)
+    errors = trajectory_errors(run.records, run.truth, run.inventory, index_set, region=region)
+    classes = trajectory_classes(run.records, run.inventory, index_set, region=region)
+    answers = answers_to_json(run.records, run.inventory, region)
+    save_trajectory(path.parent.parent, errors, run.meta, classes, answers, run.truth)
     return True
 
 
@@ -330,22 +367,32 @@ def calibration_from_runs(
     delta: float = DELTA,
     predictor: str = "world_model",
     quantile: str = PER_SCENARIO,
+    first: int = 0,
+    policy: str = DATA_POLICY,
+    calibration: str | Path | None = None,
+    more_settings: Mapping | None = None,
 ) -> CalibrationSet:
-    """The calibration set of trajectories ``0 … n_train - 1`` (sigma) and ``n_train …
-    n_train + n_cal - 1`` (scores, q_hat) saved in ``directory``: sigma per object and event
+    """The calibration set of trajectories ``first … first + n_train - 1`` (sigma) and the
+    ``n_cal`` after them (scores, q_hat) saved in ``directory``: sigma per object and event
     class, each row's largest training error over all its times, q_hat as ``quantile`` says
     (:mod:`~pss_drake.calibration.files`), the entries
     after the robot's first hazard contact left out of both; ``predictor``: the backend the
-    trajectories asked, as its settings record it. Raises ``ValueError`` for a trajectory run
-    with another closed loop than the data policy's."""
-    check_closed_loop(directory, range(n_train + n_cal), TrajectorySpec(0, seed0))
-    train, train_meta = gather(directory, range(n_train))
-    cal, cal_meta = gather(directory, range(n_train, n_train + n_cal))
+    trajectories asked, as its settings record it; ``policy`` and ``calibration``: the closed
+    loop they were run in (the data policy, or ``pss`` with that file in the loop), recorded
+    in the settings with ``more_settings``. Raises ``ValueError`` for a trajectory run with
+    another closed loop."""
+    calibration = None if calibration is None else str(calibration)
+    fit = range(first, first + n_train + n_cal)
+    check_closed_loop(directory, fit, TrajectorySpec(first, seed0, policy, calibration))
+    train, train_meta = gather(directory, fit[:n_train])
+    cal, cal_meta = gather(directory, fit[n_train:])
     failed = sum(m.get("error") is not None for m in (*train_meta, *cal_meta))
     settings = {
         "predictor": predictor,
-        "data_policy": DATA_POLICY,
+        "data_policy": policy,
+        "in_loop_calibration": None if calibration is None else calibration_label(calibration),
         "first_seed": seed0,
+        "first_index": first,
         "n_train": n_train,
         "n_cal": n_cal,
         "failed_trajectories": failed,
@@ -354,8 +401,10 @@ def calibration_from_runs(
         "split": "by whole trajectory: the first n_train of the stream train sigma, the next "
         "n_cal give the scores",
         "quantile": quantile,
+        "workspace_half_width": WORKSPACE_HALF_WIDTH,
         "command": f"pss-drake calibrate --n-train {n_train} --n-cal {n_cal} --seed {seed0}"
         f" --quantile {quantile}",
+        **(more_settings or {}),
     }
     index_sets = {s: scenario_index_set(s) for s in SCENARIOS}
     return calibrate_set(train, cal, index_sets, delta=delta, settings=settings, quantile=quantile)
