@@ -436,6 +436,25 @@ def test_calibrate_end_to_end(tmp_path):
         again = load_trajectory(trajectory_path(runs, i))
         np.testing.assert_array_equal(again[0], errors)
         np.testing.assert_array_equal(again[1], classes)
+    # The workspace's width is this code's: a file scored over a narrower band (an older
+    # index set) is scored over this one again.
+    from pss_drake.calibration.index_set import WORKSPACE_HALF_WIDTH
+    from pss_drake.calibration.records import answers_to_json
+    from pss_drake.calibration.trajectories import load_recorded_run
+
+    run = load_recorded_run(trajectory_path(runs, 1))
+    narrow = (run.region[0], run.region[1], 0.2)
+    save_trajectory(
+        runs,
+        np.zeros_like(saved[1][0]),
+        run.meta,
+        saved[1][1],
+        answers_to_json(run.records, run.inventory, narrow),
+        run.truth,
+    )
+    rescore(runs, progress=False)
+    np.testing.assert_array_equal(load_trajectory(trajectory_path(runs, 1))[0], saved[1][0])
+    assert load_recorded_run(trajectory_path(runs, 1)).region[2] == WORKSPACE_HALF_WIDTH
     report = coverage_of_held_out(cal, held_out_scores(runs, cal, range(3, 6)))
     assert report.overall.n == 3 and report.overall.covered == 3  # q_hat = inf covers all
     # A failed trajectory is kept and scores +inf.
