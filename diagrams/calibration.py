@@ -539,6 +539,30 @@ def q_hat_change(before, after) -> float:
     return max(changes)
 
 
+def _check_round(made, path, n_train, n_cal, seed0, first, delta, quantile, rule) -> None:
+    """Raise ``ValueError`` if the round file ``made`` (at ``path``) was made with other
+    settings than this run's: resuming would mix two calibrations."""
+    settings = made.settings
+    want = {
+        "n_train": n_train,
+        "n_cal": n_cal,
+        "first_seed": seed0,
+        "first_index": first,
+        "quantile": quantile,
+    }
+    got = {k: settings.get(k) for k in want}
+    fixed_point = settings.get("fixed_point", {})
+    for k in ("rounds_max", "tolerance"):
+        want[k], got[k] = rule[k], fixed_point.get(k)
+    want["delta"], got["delta"] = delta, made.delta
+    if got != want:
+        wrong = ", ".join(f"{k} {got[k]}, not {want[k]}" for k in want if got[k] != want[k])
+        raise ValueError(
+            f"{path} was made with other settings ({wrong}); use another --dir, or the"
+            " settings it was made with"
+        )
+
+
 def calibrate_in_loop(
     directory: Path,
     *,
@@ -605,6 +629,7 @@ def calibrate_in_loop(
         fit = range(r * n_fit, (r + 1) * n_fit)
         if made_path.is_file():
             made = load_calibration(made_path)
+            _check_round(made, made_path, n_train, n_cal, seed0, fit.start, delta, quantile, rule)
         else:
             generate(
                 folder,

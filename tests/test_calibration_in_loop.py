@@ -133,6 +133,11 @@ def test_an_interrupted_calibration_resumes_without_remaking_a_round(tmp_path, m
     assert {p.name: p.read_bytes() for p in tmp_path.glob("calibration*.json")} == made
     assert again["coverage"] == first["coverage"]
     assert again["resplit_coverage"] == first["resplit_coverage"]
+    # A run with other settings does not resume from this folder's rounds.
+    with pytest.raises(ValueError, match="other settings .*tolerance 0.25, not 0.3"):
+        calibrate_in_loop(tmp_path, rounds=2, tolerance=0.3, **SIZES)
+    with pytest.raises(ValueError, match="n_cal 300, not 270"):
+        calibrate_in_loop(tmp_path, rounds=2, **{**SIZES, "n_cal": 270})
     lo, hi = again["resplit_coverage"]["theory"]
     assert lo == pytest.approx(0.95) and hi == pytest.approx(0.95 + 1 / 101)
 
