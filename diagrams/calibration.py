@@ -349,12 +349,12 @@ def _coverage_figures(
     policy: str,
     predictor: Any,
     resplits: int,
-    by_seed: tuple[Path, range, int] | None,
+    by_seed: tuple[range, int] | None,
 ) -> dict:
     """Held-out coverage of ``made`` over trajectories ``test`` saved in ``folder`` (run by
     ``policy``), its re-splits with the calibration's own scores (``resplits`` K > 0), and,
-    with ``by_seed`` ``(scores folder, score indices, seed0)``, coverage per case seed of the
-    calibration's scores and the held-out ones."""
+    with ``by_seed`` ``(indices of the calibration's scores, seed0)``, coverage per case seed
+    of the calibration's scores and the held-out ones."""
     from pss_drake.calibration.conformal import resplit_coverage
 
     held_out = held_out_scores(folder, made, test)
@@ -374,13 +374,10 @@ def _coverage_figures(
         },
     }
     if by_seed is not None:
-        # The calibration scores and the held-out ones, per case seed (in-sample for the
-        # former: q_hat was chosen from them); the score folder's indices precede the test's.
-        score_folder, score_indices, seed0 = by_seed
-        own = held_out_scores(score_folder, made, score_indices) if score_folder != folder else {}
-        pooled = {
-            k: np.concatenate([own.get(k, made.scores[k]), held_out.get(k, [])]) for k in made.parts
-        }
+        # The calibration's own scores (in-sample: q_hat was chosen from them) and the
+        # held-out ones, per case seed; the scores' trajectories precede the held-out ones.
+        score_indices, seed0 = by_seed
+        pooled = {k: np.concatenate([made.scores[k], held_out.get(k, [])]) for k in made.parts}
         seeds = coverage_by_seed(made, pooled, [*score_indices, *test], seed0)
         figures["coverage_by_seed"] = {
             str(seed): {"covered": c, "n": n} for seed, (c, n) in seeds.items()
@@ -504,7 +501,7 @@ def calibrate(
         progress=progress,
         predictor=predictor,
     )
-    by_seed = (directory, range(n_train, n_fit), seed0) if policy == DATA_POLICY else None
+    by_seed = (range(n_train, n_fit), seed0) if policy == DATA_POLICY else None
     figures.update(_coverage_figures(made, directory, test, policy, predictor, resplits, by_seed))
     return figures
 
@@ -704,6 +701,6 @@ def calibrate_in_loop(
         progress=progress,
         predictor=predictor,
     )
-    by_seed = (directory / f"round{r}", range(r * n_fit + n_train, (r + 1) * n_fit), seed0)
+    by_seed = (range(r * n_fit + n_train, (r + 1) * n_fit), seed0)
     figures.update(_coverage_figures(made, held_out, test, "pss", predictor, resplits, by_seed))
     return figures
