@@ -60,6 +60,7 @@ from pss_drake.calibration.trajectories import (
     coverage_of_held_out,
     held_out_scores,
     latency_figures,
+    left_workspace_figures,
     load_trajectory,
     rescore_trajectory,
     save_trajectory,
@@ -168,7 +169,9 @@ def run_trajectory(
         "pose_index": spec.pose_index,
         **spec.closed_loop(),
         "predictor": trajectory_predictor(predictor),
-        "episode": {k: row[k] for k in ("safe", "goal_reached", "wall_time", "sim_time")},
+        "episode": {
+            k: row[k] for k in ("safe", "goal_reached", "wall_time", "sim_time", "max_route_offset")
+        },
         "first_hazard_contact_time": row["first_hazard_contact_time"],
         "latencies": [r.latency for r in recording.records],
         "invalid": sum(not r.prediction.valid for r in recording.records),
@@ -363,6 +366,7 @@ def _coverage_figures(
         "coverage_policy": policy,
         "coverage_predictor": trajectory_predictor(predictor),
         "held_out": latency_figures(folder, test),
+        "held_out_left_workspace": left_workspace_figures(folder, test),
         "coverage": {
             "overall": _coverage_dict(report.overall),
             **{k: _coverage_dict(v) for k, v in report.per_scenario.items()},

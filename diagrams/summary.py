@@ -15,8 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pss_drake.calibration.index_set import WORKSPACE_HALF_WIDTH
-from pss_drake.monitor import ROBOT_RADIUS
+from pss_drake.calibration.index_set import left_workspace
 from pss_drake.scenarios.registry import SCENARIOS
 
 from .batch import latest_rows
@@ -116,7 +115,7 @@ def _left_workspace(rows: list[dict]) -> float | None:
     offsets = [r["max_route_offset"] for r in rows if r.get("max_route_offset") is not None]
     if not offsets:
         return None
-    return float(np.mean(np.asarray(offsets) + ROBOT_RADIUS > WORKSPACE_HALF_WIDTH))
+    return float(np.mean(left_workspace(offsets)))
 
 
 def _pct(x: float | None) -> str:

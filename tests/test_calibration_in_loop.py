@@ -48,6 +48,7 @@ def _fake_generate(scale_of, calls):
                 "latencies": [0.01],
                 "invalid": 0,
                 "first_hazard_contact_time": None,
+                "episode": {"max_route_offset": 0.1 * (i % 30)},
                 **spec.closed_loop(),
             }
             shape, size = scale
@@ -96,6 +97,9 @@ def test_rounds_stop_once_q_hat_settles_and_the_last_file_ships(tmp_path, monkey
     assert meta["policy"] == "pss" and same_calibration(meta["calibration"], f"x@{_digest(out)}")
     assert figures["coverage"]["overall"]["n"] == 60
     assert figures["fixed_point"]["converged"]
+    # Offsets 0 ... 2.9 m, each twice: a body of radius 0.403 m is out of the 3 m band from
+    # 2.6 m on.
+    assert figures["held_out_left_workspace"] == {"n": 60, "left": 2 * 4}
     assert set(figures["held_out_q_hat"]) == {"ceiling", "stack", "dominoes"}
 
 

@@ -198,6 +198,12 @@ def _text(figures: dict) -> str:
                 f"coverage {k:9s} {c['covered']}/{c['n']} = {c['rate']:.3f} "
                 f"(95 % Clopper-Pearson [{lo:.3f}, {hi:.3f}])"
             )
+    left = figures.get("held_out_left_workspace")
+    if left and left["n"]:
+        lines.append(
+            f"robot's body outside the workspace band: {left['left']} of {left['n']} held-out"
+            " trajectories"
+        )
     if "held_out_q_hat" in figures:
         own = ", ".join(f"{k} {_number(v)}" for k, v in figures["held_out_q_hat"].items())
         lines.append(f"q_hat the held-out scores would give themselves: {own}")

@@ -273,6 +273,15 @@ def workspace(case) -> Region:
     )
 
 
+def left_workspace(max_route_offsets) -> np.ndarray:
+    """Which episodes (bool, one per entry) took the robot's body out of the workspace's
+    band: its base strayed farther than :data:`WORKSPACE_HALF_WIDTH` less the body's radius
+    from the route line (``max_route_offset``, the largest ``|y|`` of the base, m)."""
+    from pss_drake.monitor import ROBOT_RADIUS
+
+    return np.asarray(max_route_offsets, dtype=float) + ROBOT_RADIUS > WORKSPACE_HALF_WIDTH
+
+
 def class_key(object_id: str, event_class: str) -> str:
     """The index-set row key of ``object_id`` in ``event_class`` (``"ball@moving"``)."""
     if event_class not in EVENT_CLASSES:

@@ -49,6 +49,7 @@ from pss_drake.calibration.files import (
 from pss_drake.calibration.index_set import (
     WORKSPACE_HALF_WIDTH,
     IndexSet,
+    left_workspace,
     object_index_set,
     scenario_index_set,
 )
@@ -490,3 +491,17 @@ def latency_figures(directory: Path, indices: Iterable[int]) -> dict:
         for s, v in by_scenario.items()
     }
     return {"latency": latency, "invalid_answers": invalid, "answers": answers, "failed": failed}
+
+
+def left_workspace_figures(directory: Path, indices: Iterable[int]) -> dict:
+    """Of the saved trajectories ``indices`` that record the robot's largest offset from the
+    route line (format 14 files made before did not), how many took its body out of the
+    workspace's band (:func:`~pss_drake.calibration.index_set.left_workspace`)."""
+    offsets = []
+    for i in indices:
+        _, _, meta = load_trajectory(trajectory_path(directory, i))
+        offset = (meta.get("episode") or {}).get("max_route_offset")
+        if offset is not None:
+            offsets.append(offset)
+    left = int(np.count_nonzero(left_workspace(offsets))) if offsets else 0
+    return {"n": len(offsets), "left": left}
