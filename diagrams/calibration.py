@@ -683,6 +683,18 @@ def calibrate_in_loop(
         if made.settings["fixed_point"]["stopped"]:
             break
         previous, in_loop = made, made_path
+    # How each file covered the round it was in the loop of (out of sample: file r was made
+    # from round r - 1): what a file made elsewhere is worth where it is used.
+    in_own_loop = {}
+    for k in range(1, r + 1):
+        used = load_calibration(directory / f"calibration{k}.json")
+        scores_k = held_out_scores(directory / f"round{k}", used, range(k * n_fit, (k + 1) * n_fit))
+        report = coverage_of_held_out(used, scores_k)
+        in_own_loop[f"calibration{k}"] = {
+            "round": k,
+            "overall": _coverage_dict(report.overall),
+            **{s: _coverage_dict(c) for s, c in report.per_scenario.items()},
+        }
     final = directory / f"calibration{r + 1}.json"
     path = Path(out) if out is not None else directory / "calibration.json"
     if path.resolve() != final.resolve():
@@ -691,6 +703,7 @@ def calibrate_in_loop(
         shutil.copyfile(final, tmp)
         tmp.replace(path)
     figures = _file_figures(made, path, latencies)
+    figures["rounds_coverage"] = in_own_loop
     if not coverage:
         return figures
     test = range((r + 1) * n_fit, (r + 1) * n_fit + n_test)

@@ -101,6 +101,14 @@ def test_rounds_stop_once_q_hat_settles_and_the_last_file_ships(tmp_path, monkey
     # 2.6 m on.
     assert figures["held_out_left_workspace"] == {"n": 60, "left": 2 * 4}
     assert set(figures["held_out_q_hat"]) == {"ceiling", "stack", "dominoes"}
+    # Each file's coverage of the round it was in the loop of: file 1 (the data policy's
+    # light tail) covers few of pss's heavy-tailed round 1, file 2 most of round 2.
+    rounds = figures["rounds_coverage"]
+    assert list(rounds) == ["calibration1", "calibration2"]
+    assert rounds["calibration1"]["overall"]["n"] == 330 == rounds["calibration2"]["overall"]["n"]
+    assert (
+        rounds["calibration1"]["overall"]["rate"] < 0.8 < rounds["calibration2"]["overall"]["rate"]
+    )
 
 
 def _digest(path):

@@ -163,6 +163,17 @@ def _text(figures: dict) -> str:
                 f"  round {entry['round']} ({entry['policy']}): q_hat {own}; median margin"
                 f" {margin} m{change}"
             )
+        for name, c in figures.get("rounds_coverage", {}).items():
+            o = c["overall"]
+            per = ", ".join(
+                f"{k} {v['covered']}/{v['n']}"
+                for k, v in c.items()
+                if k not in ("round", "overall")
+            )
+            lines.append(
+                f"  {name} in its own loop (round {c['round']}): covers {o['covered']}/{o['n']}"
+                f" = {o['rate']:.3f} ({per})"
+            )
         state = "converged" if fp["converged"] else "did not converge"
         lines.append(
             f"  fixed point: {state} after round {fp['round']} (tolerance {fp['tolerance']},"
