@@ -58,6 +58,7 @@ from pss_drake.calibration.trajectories import (
     check_closed_loop,
     coverage_by_seed,
     coverage_of_held_out,
+    episode_figures,
     held_out_scores,
     latency_figures,
     left_workspace_figures,
@@ -686,6 +687,10 @@ def calibrate_in_loop(
     # How each file covered the round it was in the loop of (out of sample: file r was made
     # from round r - 1): what a file made elsewhere is worth where it is used.
     in_own_loop = {}
+    episodes = {
+        f"round{k}": episode_figures(directory / f"round{k}", range(k * n_fit, (k + 1) * n_fit))
+        for k in range(r + 1)
+    }
     for k in range(1, r + 1):
         used = load_calibration(directory / f"calibration{k}.json")
         scores_k = held_out_scores(directory / f"round{k}", used, range(k * n_fit, (k + 1) * n_fit))
@@ -704,6 +709,7 @@ def calibrate_in_loop(
         tmp.replace(path)
     figures = _file_figures(made, path, latencies)
     figures["rounds_coverage"] = in_own_loop
+    figures["rounds_episodes"] = episodes
     if not coverage:
         return figures
     test = range((r + 1) * n_fit, (r + 1) * n_fit + n_test)
@@ -720,4 +726,5 @@ def calibrate_in_loop(
     )
     by_seed = (range(r * n_fit + n_train, (r + 1) * n_fit), seed0)
     figures.update(_coverage_figures(made, held_out, test, "pss", predictor, resplits, by_seed))
+    figures["held_out_episodes"] = episode_figures(held_out, test)
     return figures

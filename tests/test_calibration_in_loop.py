@@ -48,7 +48,11 @@ def _fake_generate(scale_of, calls):
                 "latencies": [0.01],
                 "invalid": 0,
                 "first_hazard_contact_time": None,
-                "episode": {"max_route_offset": 0.1 * (i % 30)},
+                "episode": {
+                    "max_route_offset": 0.1 * (i % 30),
+                    "safe": policy == "pss" or i % 2 == 0,
+                    "goal_reached": i % 5 == 0,
+                },
                 **spec.closed_loop(),
             }
             shape, size = scale
@@ -109,6 +113,11 @@ def test_rounds_stop_once_q_hat_settles_and_the_last_file_ships(tmp_path, monkey
     assert (
         rounds["calibration1"]["overall"]["rate"] < 0.8 < rounds["calibration2"]["overall"]["rate"]
     )
+    # How each round's episodes went (the data policy's robot struck in half of them here).
+    episodes = figures["rounds_episodes"]
+    assert episodes["round0"]["ceiling"] == {"n": 110, "safe": 55, "goal": 22}  # i = 0, 15, ...
+    assert episodes["round1"]["stack"]["safe"] == episodes["round1"]["stack"]["n"] == 110
+    assert sum(v["n"] for v in figures["held_out_episodes"].values()) == 60
 
 
 def _digest(path):

@@ -174,6 +174,11 @@ def _text(figures: dict) -> str:
                 f"  {name} in its own loop (round {c['round']}): covers {o['covered']}/{o['n']}"
                 f" = {o['rate']:.3f} ({per})"
             )
+        for name, e in figures.get("rounds_episodes", {}).items():
+            per = ", ".join(
+                f"{k} {v['safe']}/{v['n']} safe, {v['goal']} at the goal" for k, v in e.items()
+            )
+            lines.append(f"  {name} episodes: {per}")
         state = "converged" if fp["converged"] else "did not converge"
         lines.append(
             f"  fixed point: {state} after round {fp['round']} (tolerance {fp['tolerance']},"
@@ -209,6 +214,12 @@ def _text(figures: dict) -> str:
                 f"coverage {k:9s} {c['covered']}/{c['n']} = {c['rate']:.3f} "
                 f"(95 % Clopper-Pearson [{lo:.3f}, {hi:.3f}])"
             )
+    if figures.get("held_out_episodes"):
+        per = ", ".join(
+            f"{k} {v['safe']}/{v['n']} safe, {v['goal']} at the goal"
+            for k, v in figures["held_out_episodes"].items()
+        )
+        lines.append(f"held-out episodes: {per}")
     left = figures.get("held_out_left_workspace")
     if left and left["n"]:
         lines.append(

@@ -505,3 +505,21 @@ def left_workspace_figures(directory: Path, indices: Iterable[int]) -> dict:
             offsets.append(offset)
     left = int(np.count_nonzero(left_workspace(offsets))) if offsets else 0
     return {"n": len(offsets), "left": left}
+
+
+def episode_figures(directory: Path, indices: Iterable[int]) -> dict:
+    """Per scenario, how the episodes of the saved trajectories ``indices`` went: ``n``, how
+    many were safe and how many reached the goal (failed runs left out). A loop whose robot
+    is struck has its entries after the contact left out of the scores (:func:`gather`), so
+    these say how much of each loop's aftermath the calibration sees."""
+    out: dict[str, dict[str, int]] = {}
+    for i in indices:
+        _, _, meta = load_trajectory(trajectory_path(directory, i))
+        episode = meta.get("episode")
+        if meta.get("error") or not episode:
+            continue
+        row = out.setdefault(meta["scenario"], {"n": 0, "safe": 0, "goal": 0})
+        row["n"] += 1
+        row["safe"] += int(bool(episode["safe"]))
+        row["goal"] += int(bool(episode["goal_reached"]))
+    return out
