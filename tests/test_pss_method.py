@@ -6,7 +6,6 @@ import pytest
 from pydrake.systems.analysis import Simulator
 
 from pss_drake.calibration import (
-    N_CAL,
     CalibrationError,
     CalibrationSet,
     predicted_occupancy,
@@ -15,6 +14,8 @@ from pss_drake.calibration import (
     shipped_calibration,
     workspace,
 )
+from pss_drake.calibration.index_set import WORKSPACE_HALF_WIDTH
+from pss_drake.calibration.trajectories import N_CAL_IN_LOOP
 from pss_drake.diagrams.episode import build_episode
 from pss_drake.diagrams.methods import METHODS
 from pss_drake.scenarios.registry import SCENARIOS, case_by_id
@@ -35,12 +36,16 @@ def _calibration(sigma=0.05) -> CalibrationSet:
 
 def test_shipped_calibration_is_a_full_calibration_of_every_scenario():
     cal = shipped_calibration()
-    assert cal.n_cal == N_CAL and cal.delta == 0.05
+    assert cal.n_cal == N_CAL_IN_LOOP and cal.delta == 0.05
     assert cal.parts == SCENARIOS
     assert np.isfinite(cal.q_hat), "the shipped calibration must give finite margins"
     assert cal.settings["predictor"] == "world_model"
     assert cal.settings["first_seed"] >= 100
-    assert cal.settings["data_policy"] == "pss_no_conformal"
+    # Made in pss's own closed loop, with the file of the round before in it.
+    assert cal.settings["data_policy"] == "pss"
+    assert cal.settings["in_loop_calibration"] is not None
+    assert cal.settings["fixed_point"]["stopped"]
+    assert cal.settings["workspace_half_width"] == WORKSPACE_HALF_WIDTH
     for s in SCENARIOS:
         # The shipped normaliser: sigma per object and event class, pooled over its times.
         assert cal.index_sets[s].object_ids == scenario_index_set(s).object_ids
