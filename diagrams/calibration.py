@@ -660,6 +660,11 @@ def calibrate_in_loop(
                     f" {tolerance} --quantile {quantile}"
                 },
             )
+            if in_loop is not None:
+                # Named within the folder (the folder may move; the digest names the file).
+                digest = made.settings["in_loop_calibration"].rsplit("@", 1)[1]
+                settings = {**made.settings, "in_loop_calibration": f"{in_loop.name}@{digest}"}
+                made = replace(made, settings=settings)
             change = None if previous is None else q_hat_change(previous, made)
             converged = change is not None and change < tolerance
             entry = {
