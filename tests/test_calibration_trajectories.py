@@ -350,8 +350,8 @@ def test_resplit_coverage_is_the_rank_bound_on_average(tmp_path, capsys):
     # `pss-drake calibrate` prints those figures, or says what it refused.
     from pss_drake.diagrams.cli import main
 
-    argv = ["calibrate", "--dir", str(tmp_path), "--n-train", "30", "--n-cal", "60"]
-    argv += ["--n-test", "60", "--coverage"]
+    argv = ["calibrate", "--dir", str(tmp_path), "--loop", DATA_POLICY, "--n-train", "30"]
+    argv += ["--n-cal", "60", "--n-test", "60", "--coverage"]
     assert main([*argv, "--resplits", "50", "--json"]) == 0
     assert json.loads(capsys.readouterr().out) == json.loads(json.dumps(figures))
     assert main(argv) == 0
