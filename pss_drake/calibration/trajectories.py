@@ -86,9 +86,9 @@ LOOPS = (DEPLOYED, DATA_POLICY)
 (:func:`~pss_drake.diagrams.calibration.calibrate_in_loop`), or one pass of the data policy's
 (:func:`~pss_drake.diagrams.calibration.calibrate`)."""
 N_TRAIN_IN_LOOP = 180
-"""Sigma trajectories of each round of the in-loop calibration: 60 per scenario (sigma is a
-largest training error, so fewer make it much smaller and the scores heavy-tailed: with 30
-per scenario the data policy's dominoes q_hat was 11.5, with 60 1.3-4.0)."""
+"""Sigma trajectories of each round of the in-loop calibration: 60 per scenario, as in the data
+policy's calibration (sigma is a row's largest training error, so fewer training trajectories
+make it smaller and the scores heavier-tailed)."""
 N_CAL_IN_LOOP = 420
 """Score trajectories of each round: 140 per scenario (q_hat is the 134th of 140 at
 delta 0.05)."""
