@@ -10,6 +10,7 @@ import toy_scenario
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 
+from pss_drake.calibration.index_set import WORKSPACE_HALF_WIDTH
 from pss_drake.current_geometry import ObjectGeoms, fixed_obstacles
 from pss_drake.diagrams.methods import FilterSpec, MethodSpec
 from pss_drake.filters import FilterResult
@@ -287,7 +288,8 @@ def test_cluster_bootstrap_and_summary(tmp_path, capsys):
                 safe = bool(rng.random() < (p_safe if method == "a" else 1.0))
                 # Method a's pose-0 robots detour 0.8 m off the route: their bodies leave the
                 # 1 m workspace. Method b's rows do not record it.
-                offset = {"max_route_offset": 0.8 if pose == 0 else 0.1} if method == "a" else {}
+                far = WORKSPACE_HALF_WIDTH - 0.2  # the body (radius 0.403 m) out of the band
+                offset = {"max_route_offset": far if pose == 0 else 0.1} if method == "a" else {}
                 if method == "b":
                     offset["calibration"] = "mine.json@0123456789ab"
                 append_row(
