@@ -31,7 +31,7 @@ from pydrake.systems.primitives import LogVectorOutput
 
 from pss_drake.calibration import workspace
 from pss_drake.calibration.conformal import DELTA, N_CAL, q_hat
-from pss_drake.calibration.files import PER_SCENARIO
+from pss_drake.calibration.files import PER_SCENARIO, calibration_label
 from pss_drake.calibration.index_set import object_index_set
 from pss_drake.calibration.records import (
     TRUTH_PERIOD,
@@ -655,16 +655,15 @@ def calibrate_in_loop(
                 policy=policy,
                 calibration=in_loop,
                 more_settings={
+                    # Named within the folder (the folder may move; the digest names the file).
+                    "in_loop_calibration": None
+                    if in_loop is None
+                    else f"{in_loop.name}@{calibration_label(in_loop).rsplit('@', 1)[1]}",
                     "command": f"pss-drake calibrate --loop deployed --n-train {n_train}"
                     f" --n-cal {n_cal} --seed {seed0} --rounds {rounds} --tolerance"
-                    f" {tolerance} --quantile {quantile}"
+                    f" {tolerance} --quantile {quantile}",
                 },
             )
-            if in_loop is not None:
-                # Named within the folder (the folder may move; the digest names the file).
-                digest = made.settings["in_loop_calibration"].rsplit("@", 1)[1]
-                settings = {**made.settings, "in_loop_calibration": f"{in_loop.name}@{digest}"}
-                made = replace(made, settings=settings)
             change = None if previous is None else q_hat_change(previous, made)
             converged = change is not None and change < tolerance
             entry = {
