@@ -277,6 +277,16 @@ def main(args: argparse.Namespace) -> int:
             counts = rescore(args.dir, progress=not args.json)
             done, failed = counts["rescored"], counts["failed"]
             say(args, f"rescored {done} trajectories ({failed} failed runs left as they are)")
+        common = {
+            "seed0": args.seed,
+            "delta": args.delta,
+            "workers": args.workers,
+            "out": args.out,
+            "coverage": args.coverage,
+            "resplits": args.resplits,
+            "predictor": predictor,
+            "quantile": args.quantile,
+        }
         if args.calibration is None and args.loop == DEPLOYED:
             if args.policy != DATA_POLICY:
                 raise ValueError(
@@ -288,16 +298,9 @@ def main(args: argparse.Namespace) -> int:
                 n_train=args.n_train or N_TRAIN_IN_LOOP,
                 n_cal=args.n_cal or N_CAL_IN_LOOP,
                 n_test=args.n_test or N_TEST_IN_LOOP,
-                seed0=args.seed,
-                delta=args.delta,
-                workers=args.workers,
-                out=args.out,
                 rounds=args.rounds,
                 tolerance=args.tolerance,
-                coverage=args.coverage,
-                resplits=args.resplits,
-                predictor=predictor,
-                quantile=args.quantile,
+                **common,
             )
         else:
             figures = calibrate(
@@ -305,16 +308,9 @@ def main(args: argparse.Namespace) -> int:
                 n_train=args.n_train or N_TRAIN,
                 n_cal=args.n_cal or N_CAL,
                 n_test=args.n_test or N_TEST,
-                seed0=args.seed,
-                delta=args.delta,
-                workers=args.workers,
-                out=args.out,
                 calibration=args.calibration,
-                coverage=args.coverage,
-                resplits=args.resplits,
                 policy=args.policy,
-                predictor=predictor,
-                quantile=args.quantile,
+                **common,
             )
     except ValueError as error:
         raise CliError(str(error)) from None
